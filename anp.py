@@ -1,0 +1,424 @@
+"""Attentive Neural Processes and MAR, the Meta-Action-Reasoner of MetaVLA.
+
+What this is: the attention blocks, the deterministic path (self-attention over context pairs, then
+cross-attention from the target query) and the stochastic path (self-attention, mean, Gaussian latent)
+of an Attentive Neural Process (ANP), assembled twice:
+  * `MAR`, the module MetaVLA plugs into its Llama decoder (paper s.3.2.1, eq. (1)-(2)): one context
+    set (the context bank) shared by a whole batch of target queries, cached as a `MARMemory`;
+  * `ANP` (and its mean-aggregation baseline `NP`), the complete 1-D regression model of Kim et al.,
+    trained on Gaussian-process curves by `python anp.py --gp` as a runnable check of the same code.
+
+What it leaves out: the VLA itself (metavla.py fuses m = [r_T ; z] into the LM head), multi-sample
+ELBO estimates (one reparameterised z, as in the reference), and the ANP paper's 2-D image experiments.
+
+References: MetaVLA paper s.3.2.1 "Architecture", eq. (1) and (2), appendix "Model Architecture" and
+the symbol table; Kim et al. 2019 "Attentive Neural Processes" and DeepMind's
+`attentive_neural_process.ipynb` (neural-processes repo); ../shared/REFERENCE.md s.7.
+
+Shape legend: B batch (curves, or VLA samples), N set size, Nc context pairs, Nt target points,
+C model width (hidden), nh heads, hs head size C // nh, dz latent size, x_dim / y_dim feature widths.
+"""
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch.distributions import Normal, kl_divergence
+
+SIGMA_FLOOR = 0.1  # ANP reference: sigma = 0.1 + 0.9 * squash(.) for both q(z|s) and p(y|...)
+Y_WIDTH = 14  # the widest action in MetaVLA's context bank (bimanual, 2 x 7-DoF)
+
+# ----------------------------------------------------------------------------------------------------
+# Leaf pieces: MLP, masked mean, multi-head attention block over sets
+
+
+def mlp(d_in, d_hidden, d_out, n_layers):
+    """n_layers Linear layers with ReLU between them, none after the last (the reference's batch_mlp)."""
+    dims = [d_in] + [d_hidden] * (n_layers - 1) + [d_out]
+    layers = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    return nn.Sequential(*layers[:-1])
+
+
+def masked_mean(h, set_mask):
+    """Mean over the set dim of h (B, N, C) using only entries where set_mask (B, N) is True."""
+    if set_mask is None:
+        return h.mean(1)
+    w = set_mask.unsqueeze(-1).to(h.dtype)  # (B, N, 1)
+    return (h * w).sum(1) / w.sum(1)  # (B, C)
+
+
+class AttentionBlock(nn.Module):
+    """Multi-head attention from queries (B, Nq, C) into a set (B, Nk, C) with a key-padding mask.
+
+    Paper appendix: "Each attention block is followed by Layer Normalization and a final MLP
+    projection". The residual around the attention is our choice (Transformer post-LN, as in
+    the common PyTorch ANP ports); self-attention is the call block(h, h, h, mask).
+    """
+
+    def __init__(self, dim, n_heads):
+        super().__init__()
+        if dim % n_heads:
+            raise ValueError(f"hidden={dim} must be divisible by n_heads={n_heads}")
+        self.n_heads = n_heads
+        self.q_proj, self.k_proj, self.v_proj = (nn.Linear(dim, dim) for _ in range(3))
+        self.out_proj = nn.Linear(dim, dim)
+        self.norm = nn.LayerNorm(dim)
+        self.proj = mlp(dim, dim, dim, 2)
+
+    def forward(self, query, key, value, key_mask=None):
+        B, Nq, C = query.shape
+        Nk, nh = key.shape[1], self.n_heads
+        q = self.q_proj(query).view(B, Nq, nh, C // nh).transpose(1, 2)  # (B, nh, Nq, hs)
+        k = self.k_proj(key).view(B, Nk, nh, C // nh).transpose(1, 2)  # (B, nh, Nk, hs)
+        v = self.v_proj(value).view(B, Nk, nh, C // nh).transpose(1, 2)  # (B, nh, Nk, hs)
+        mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, Nk), True = attend
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, nh, Nq, hs)
+        a = a.transpose(1, 2).reshape(B, Nq, C)  # (B, Nq, C)
+        return self.proj(self.norm(query + self.out_proj(a)))  # (B, Nq, C)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The two paths of an (A)NP, batched over B context sets; `attentive=False` gives the NP baseline.
+#
+#   deterministic:  r_Ci = SelfAttn( MLP([x_Ci ; y_Ci]) )_i              (paper: "self-attention rep.")
+#                   r_T  = CrossAttn( q = g(x_T), k = g(x_C), v = r_C )  (g: one MLP shared by k and q)
+#   stochastic:     s_Ci = SelfAttn( MLP'([x_Ci ; y_Ci]) )_i,   s̄_C = mean_i s_Ci
+#                   q(z | s̄_C) = N(mu(s̄_C), sigma(s̄_C)),     sigma = 0.1 + 0.9 * sigmoid(.)
+#   NP baseline:    no attention; r_T = mean_i MLP([x_Ci ; y_Ci]) for every target, s̄_C = mean_i MLP'(.)
+
+
+class DeterministicPath(nn.Module):
+    """Context pairs -> r_C (memory), then target inputs -> r_T."""
+
+    def __init__(self, x_dim, pair_dim, hidden, n_heads, attentive=True):
+        super().__init__()
+        self.attentive = attentive
+        self.pair_mlp = mlp(pair_dim, hidden, hidden, 3)
+        if attentive:
+            self.self_attn = AttentionBlock(hidden, n_heads)
+            self.key_query_mlp = mlp(x_dim, hidden, hidden, 2)  # ANP reference: rep='mlp', shared
+            self.cross_attn = AttentionBlock(hidden, n_heads)
+
+    def encode(self, x_C, pairs_C, set_mask=None):
+        """-> r_C (B, Nc, C) and the cross-attention keys k_C = g(x_C) (B, Nc, C), None for the NP."""
+        r_C = self.pair_mlp(pairs_C)  # (B, Nc, C)
+        if not self.attentive:
+            return r_C, None
+        return self.self_attn(r_C, r_C, r_C, set_mask), self.key_query_mlp(x_C)
+
+    def query(self, x_T, r_C, k_C, set_mask=None):
+        """-> r_T (B, Nt, C): what the context says about each target input x_T (B, Nt, x_dim)."""
+        if not self.attentive:
+            return masked_mean(r_C, set_mask).unsqueeze(1).expand(-1, x_T.shape[1], -1)
+        return self.cross_attn(self.key_query_mlp(x_T), k_C, r_C, set_mask)
+
+
+class LatentPath(nn.Module):
+    """A set of pairs -> the Gaussian q(z | s̄); the same module gives the prior and the posterior."""
+
+    def __init__(self, pair_dim, hidden, latent_dim, n_heads, attentive=True):
+        super().__init__()
+        self.attentive = attentive
+        self.pair_mlp = mlp(pair_dim, hidden, hidden, 3)
+        if attentive:
+            self.self_attn = AttentionBlock(hidden, n_heads)
+        self.head = mlp(hidden, hidden, 2 * latent_dim, 2)  # -> (mu, pre-sigma)
+
+    def forward(self, pairs, set_mask=None):
+        """pairs (B, N, pair_dim) -> q(z | s̄) as a Normal with batch shape (B, dz)."""
+        s = self.pair_mlp(pairs)  # (B, N, C)
+        if self.attentive:
+            s = self.self_attn(s, s, s, set_mask)  # s_i
+        mu, pre_sigma = self.head(masked_mean(s, set_mask)).chunk(2, dim=-1)  # (B, dz) each
+        return Normal(mu, SIGMA_FLOOR + (1 - SIGMA_FLOOR) * torch.sigmoid(pre_sigma))
+
+
+# ----------------------------------------------------------------------------------------------------
+# MAR: one context set (the context bank) shared by a batch of target queries
+#
+#   eq. (1)  p(y_T | x_T, x_C, y_C) := ∫ p(y_T | x_T, r_T, z) q(z | s̄_C) dz
+#   eq. (2)  log p(y_T | x_T, x_C, y_C) >= E_{q(z|s̄_T)}[ log p(y_T | x_T, r_T, z) ] - KL( q(z|s̄_T) || q(z|s̄_C) )
+#
+# MAR returns m = [r_T ; z] (or r_T alone, the paper's default); the VLA's LM head is the decoder
+# p(y_T | x_T, r_T, z). The KL is summed over dz and divided by B, the number of target pairs (ANP).
+
+
+@dataclass
+class MARMemory:
+    """Everything that depends only on the context set; batch dim 1. The VLA caches it at inference."""
+
+    r_C: torch.Tensor  # (1, Nc, C) deterministic context reps
+    k_C: torch.Tensor  # (1, Nc, C) cross-attention keys g(x_C)
+    set_mask: torch.Tensor  # (1, Nc) bool, True = a real context pair
+    prior_mu: torch.Tensor | None = None  # (1, dz) mean of q(z | s̄_C); stochastic path only
+    prior_sigma: torch.Tensor | None = None  # (1, dz)
+
+
+class MAR(nn.Module):
+    """Meta-Action-Reasoner. x: a backbone feature (x_dim); y: an action padded to y_dim with a mask.
+
+    The paper's "MAR latent dimension 2048" (7B) is `hidden` here, and `latent_dim` with the
+    stochastic path (our reading: the paper's default MAR is deterministic yet lists that width).
+    """
+
+    def __init__(self, x_dim, y_dim=Y_WIDTH, hidden=128, latent_dim=128, n_heads=8, stochastic=False):
+        super().__init__()
+        self.x_dim, self.y_dim, self.stochastic = x_dim, y_dim, stochastic
+        pair_dim = x_dim + 2 * y_dim  # [x ; y * y_mask ; y_mask]
+        self.deterministic = DeterministicPath(x_dim, pair_dim, hidden, n_heads)
+        self.latent = LatentPath(pair_dim, hidden, latent_dim, n_heads) if stochastic else None
+        self.out_dim = hidden + latent_dim if stochastic else hidden  # m = [r_T ; z] or r_T
+
+    def _pairs(self, x, y, y_mask):
+        """x (N, x_dim), y (N, y_dim), y_mask (N, y_dim) bool -> (1, N, pair_dim).
+
+        Our choice for mixing 7-DoF and 14-DoF actions in one memory: y is embedded as
+        [y * y_mask ; y_mask], so a padded dim is told apart from a real zero and its value is unused.
+        """
+        N = x.shape[0]
+        if x.shape != (N, self.x_dim) or y.shape != (N, self.y_dim):
+            raise ValueError(f"MAR expects x ({N}, {self.x_dim}) and y ({N}, {self.y_dim}), "
+                             f"got x {tuple(x.shape)}, y {tuple(y.shape)}")
+        if y_mask is None:
+            y_mask = torch.ones_like(y, dtype=torch.bool)
+        if y_mask.shape != y.shape or y_mask.dtype != torch.bool:
+            raise ValueError(f"y_mask must be bool {tuple(y.shape)}, got {y_mask.dtype} {tuple(y_mask.shape)}")
+        y = torch.where(y_mask, y, 0)  # where, not *, so NaN/garbage in padded dims cannot leak
+        return torch.cat([x, y, y_mask.to(x.dtype)], dim=-1).unsqueeze(0)  # (1, N, pair_dim)
+
+    def encode_context(self, x_C, y_C, y_mask, set_mask=None):
+        """x_C (Nc, x_dim), y_C (Nc, y_dim), y_mask (Nc, y_dim) bool, set_mask (Nc,) bool -> MARMemory.
+
+        Runs with autograd as called, so MAR's weights learn through the context encoding.
+        """
+        Nc = x_C.shape[0]
+        if set_mask is None:
+            set_mask = torch.ones(Nc, dtype=torch.bool, device=x_C.device)
+        if set_mask.shape != (Nc,) or set_mask.dtype != torch.bool or not set_mask.any():
+            raise ValueError(f"set_mask must be bool ({Nc},) with at least one True, "
+                             f"got {set_mask.dtype} {tuple(set_mask.shape)}, {int(set_mask.sum())} True")
+        # Zero padded entries (where, not *): masked attention and mean then ignore them, and nothing
+        # non-finite in a padded row can reach a real one through 0 * NaN.
+        x_C = torch.where(set_mask[:, None], x_C, 0)
+        pairs_C = torch.where(set_mask[None, :, None], self._pairs(x_C, y_C, y_mask), 0)  # (1, Nc, pair_dim)
+        set_mask = set_mask.unsqueeze(0)  # (1, Nc)
+        r_C, k_C = self.deterministic.encode(x_C.unsqueeze(0), pairs_C, set_mask)
+        if self.latent is None:
+            return MARMemory(r_C, k_C, set_mask)
+        prior = self.latent(pairs_C, set_mask)  # q(z | s̄_C)
+        return MARMemory(r_C, k_C, set_mask, prior.mean, prior.stddev)
+
+    def forward(self, x_T, memory, y_T=None, y_T_mask=None):
+        """x_T (B, x_dim) -> (m (B, out_dim), kl scalar or None).
+
+        Training with the stochastic path and y_T given: posterior q(z | s̄_T) from the batch's own
+        (x_T, y_T) pairs, one z shared by the batch (one context set, one prior; the paper's s̄_T is a
+        mean over all target reps), and kl = KL(q(z|s̄_T) || q(z|s̄_C)).sum(-1) / B. The ANP's targets
+        include its contexts; here the batch and the context bank are disjoint, so s̄_T uses the batch.
+        Otherwise (eval, or no y_T) z = prior mean and kl = None.
+        """
+        if x_T.dim() != 2 or x_T.shape[1] != self.x_dim:
+            raise ValueError(f"MAR expects x_T (B, {self.x_dim}), got {tuple(x_T.shape)}")
+        B = x_T.shape[0]
+        r_T = self.deterministic.query(x_T.unsqueeze(0), memory.r_C, memory.k_C, memory.set_mask)[0]  # (B, C)
+        if self.latent is None:
+            return r_T, None
+        if self.training and y_T is not None:
+            posterior = self.latent(self._pairs(x_T, y_T, y_T_mask))  # q(z | s̄_T), batch shape (1, dz)
+            prior = Normal(memory.prior_mu, memory.prior_sigma)
+            z = posterior.rsample()  # (1, dz), reparameterised
+            kl = kl_divergence(posterior, prior).sum(-1)[0] / B
+        else:
+            z, kl = memory.prior_mu, None  # never the target-informed posterior at eval (label leak)
+        return torch.cat([r_T, z.expand(B, -1)], dim=-1), kl  # m = [r_T ; z]  (B, C + dz)
+
+
+# ----------------------------------------------------------------------------------------------------
+# ANP for 1-D regression (Kim et al. 2019, s.3): batched contexts, decoder, ELBO loss
+
+
+class ANP(nn.Module):
+    """Both paths plus the decoder concat(r_T, z, x_T) -> MLP -> (mu, sigma = 0.1 + 0.9 softplus)."""
+
+    def __init__(self, x_dim=1, y_dim=1, hidden=128, latent_dim=128, n_heads=8, attentive=True):
+        super().__init__()
+        self.deterministic = DeterministicPath(x_dim, x_dim + y_dim, hidden, n_heads, attentive)
+        self.latent = LatentPath(x_dim + y_dim, hidden, latent_dim, n_heads, attentive)
+        self.decoder = mlp(hidden + latent_dim + x_dim, hidden, 2 * y_dim, 3)
+
+    def forward(self, x_C, y_C, x_T, y_T=None):
+        """x_C (B, Nc, x_dim), y_C (B, Nc, y_dim), x_T (B, Nt, x_dim), y_T (B, Nt, y_dim) or None.
+
+        -> (p(y_T | x_T, r_T, z) as a Normal (B, Nt, y_dim), KL per curve (B,) or None).
+        Training with y_T: z ~ q(z | s̄_T), the targets including the contexts; else z = prior mean.
+        """
+        pairs_C = torch.cat([x_C, y_C], -1)  # (B, Nc, x_dim + y_dim)
+        r_C, k_C = self.deterministic.encode(x_C, pairs_C)
+        r_T = self.deterministic.query(x_T, r_C, k_C)  # (B, Nt, C)
+        prior = self.latent(pairs_C)  # q(z | s̄_C), (B, dz)
+        if self.training and y_T is not None:
+            posterior = self.latent(torch.cat([x_T, y_T], -1))  # q(z | s̄_T)
+            z, kl = posterior.rsample(), kl_divergence(posterior, prior).sum(-1)  # (B, dz), (B,)
+        else:
+            z, kl = prior.mean, None
+        z = z.unsqueeze(1).expand(-1, x_T.shape[1], -1)  # tiled per target (B, Nt, dz)
+        mu, pre_sigma = self.decoder(torch.cat([r_T, z, x_T], -1)).chunk(2, dim=-1)
+        return Normal(mu, SIGMA_FLOOR + (1 - SIGMA_FLOOR) * F.softplus(pre_sigma)), kl
+
+
+def NP(**kwargs):
+    """The Neural Process baseline: the same model with mean aggregation instead of attention."""
+    return ANP(attentive=False, **kwargs)
+
+
+# Negative eq. (2) per target point, the ANP convention (REFERENCE s.7), z ~ q(z | s̄_T) sampled once:
+#   loss = mean_{b, t} -log N(y_bt | mu(r_bt, z_b, x_bt), sigma(.)) + mean_b KL(q(z|s̄_T,b) || q(z|s̄_C,b)) / Nt
+# With sigma >= 0.1 the NLL per point cannot go below 0.5 log(2 pi) + log(0.1) = -1.3836.
+
+
+def elbo_loss(p_y, y_T, kl):
+    """p_y (B, Nt, y_dim) Normal, y_T (B, Nt, y_dim), kl (B,) summed over dz -> scalar loss."""
+    return -p_y.log_prob(y_T).mean() + (kl / y_T.shape[1]).mean()
+
+
+# ----------------------------------------------------------------------------------------------------
+# 1-D Gaussian-process data (REFERENCE s.7, the reference notebook's GPCurvesReader)
+
+GP = dict(lengthscale=(0.1, 0.6), signal=(0.1, 1.0), noise=0.02, x_range=(-2.0, 2.0),
+          context=(3, 49), extra_targets=(2, 50), batch=16)
+
+
+def gp_curves(x, generator):
+    """y ~ GP(0, k) at x (B, N, 1), k = s^2 exp(-(x - x')^2 / (2 l^2)) + noise^2 I, per-curve l and s."""
+    B = x.shape[0]
+    lo, hi = GP["lengthscale"]
+    l = lo + (hi - lo) * torch.rand(B, 1, 1, generator=generator, dtype=torch.float64)
+    lo, hi = GP["signal"]
+    s = lo + (hi - lo) * torch.rand(B, 1, 1, generator=generator, dtype=torch.float64)
+    x64 = x.to(torch.float64)
+    k = s**2 * torch.exp(-0.5 * ((x64 - x64.transpose(1, 2)) / l) ** 2)  # (B, N, N)
+    k = k + GP["noise"] ** 2 * torch.eye(x.shape[1], dtype=torch.float64)  # float64: Cholesky-safe
+    eps = torch.randn(B, x.shape[1], 1, generator=generator, dtype=torch.float64)
+    return (torch.linalg.cholesky(k) @ eps).to(x.dtype)  # (B, N, 1)
+
+
+def gp_batch(generator, batch_size=GP["batch"]):
+    """-> x_C, y_C (B, Nc, 1), x_T, y_T (B, Nt, 1); the targets are the Nc contexts first, then extras."""
+    Nc = int(torch.randint(GP["context"][0], GP["context"][1] + 1, (), generator=generator))
+    Nt = Nc + int(torch.randint(GP["extra_targets"][0], GP["extra_targets"][1] + 1, (), generator=generator))
+    lo, hi = GP["x_range"]
+    x_T = lo + (hi - lo) * torch.rand(batch_size, Nt, 1, generator=generator)
+    y_T = gp_curves(x_T, generator)
+    return x_T[:, :Nc], y_T[:, :Nc], x_T, y_T
+
+
+def train_gp(model, steps, lr, generator, desc):
+    """Adam with cosine decay on fresh GP batches; one reparameterised z per step."""
+    from tqdm import tqdm
+
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    model.train()
+    bar = tqdm(range(steps), desc=desc, mininterval=1.0)
+    for _ in bar:
+        x_C, y_C, x_T, y_T = gp_batch(generator)
+        p_y, kl = model(x_C, y_C, x_T, y_T)
+        loss = elbo_loss(p_y, y_T, kl)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        bar.set_postfix(loss=f"{loss.item():.3f}", refresh=False)
+
+
+@torch.no_grad()
+def evaluate_gp(model, batches):
+    """Per-point NLL with z = prior mean (eval mode): on the context points, and on the held-out
+    targets (the extra points, not in the context)."""
+    model.eval()
+    ctx, tgt = [], []
+    for x_C, y_C, x_T, y_T in batches:
+        nll = -model(x_C, y_C, x_T)[0].log_prob(y_T)  # (B, Nt, 1)
+        ctx.append(nll[:, : x_C.shape[1]].flatten())
+        tgt.append(nll[:, x_C.shape[1]:].flatten())
+    return {"context_nll": torch.cat(ctx).mean().item(), "target_nll": torch.cat(tgt).mean().item()}
+
+
+def plot_gp(models, path, generator, n_curves=3, n_context=10):
+    """ANP paper fig. 1 style: truth, contexts, mean and +-2 sigma; one column per model."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = torch.linspace(*GP["x_range"], 200).expand(n_curves, -1).unsqueeze(-1)  # (n, 200, 1)
+    y = gp_curves(x, generator)
+    idx = torch.randperm(200, generator=generator)[:n_context]
+    fig, axes = plt.subplots(n_curves, len(models), figsize=(5 * len(models), 2.6 * n_curves),
+                             sharex=True, squeeze=False)
+    for col, (name, model) in enumerate(models.items()):
+        model.eval()
+        with torch.no_grad():
+            p_y = model(x[:, idx], y[:, idx], x)[0]
+        for row in range(n_curves):
+            ax, mu, sd = axes[row, col], p_y.mean[row, :, 0], p_y.stddev[row, :, 0]
+            ax.plot(x[row, :, 0], y[row, :, 0], "k:", lw=1.5, label="ground truth")
+            ax.plot(x[row, :, 0], mu, "b", lw=2, label="predicted mean")
+            ax.fill_between(x[row, :, 0], mu - 2 * sd, mu + 2 * sd, color="tab:blue", alpha=0.2, label="±2σ")
+            ax.plot(x[row, idx, 0], y[row, idx, 0], "ko", ms=5, label="context")
+            if row == 0:
+                ax.set_title(name)
+    axes[0, -1].legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Command line: python anp.py --gp [--steps N] [--seed S] [--out PNG] [--json]
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description="Train an NP and an ANP on 1-D GP curves and compare them.")
+    parser.add_argument("--gp", action="store_true", help="run the GP regression demo")
+    parser.add_argument("--steps", type=int, default=3000, help="training steps per model")
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (cosine decay)")
+    parser.add_argument("--seed", type=int, default=0, help="weight init and training curves")
+    parser.add_argument("--out", default="docs/anp_gp.png", help="where to save the figure")
+    parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    args = parser.parse_args(argv)
+    if not args.gp:
+        parser.error("nothing to do: pass --gp")
+    if args.steps < 1 or args.lr <= 0:
+        parser.error(f"--steps must be >= 1 and --lr > 0, got {args.steps} and {args.lr}")
+    t0 = time.time()
+    # One thread: these small matmuls gain little from a second one (about 36 vs 42 ms per ANP step on
+    # 2 cores), and OpenMP threads that spin on a shared machine slowed a run tenfold.
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)  # weight init
+    models = {"NP": NP(), "ANP": ANP()}
+    for name, model in models.items():  # both models see the same training curves
+        train_gp(model, args.steps, args.lr, torch.Generator().manual_seed(args.seed), name)
+    eval_gen = torch.Generator().manual_seed(1234)  # the same held-out curves for every run and model
+    held_out = [gp_batch(eval_gen) for _ in range(16)]
+    results = {name: evaluate_gp(model, held_out) for name, model in models.items()}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    plot_gp(models, args.out, torch.Generator().manual_seed(5678))
+    seconds = time.time() - t0
+    print(f"\n{'model':<6} {'context NLL/point':>18} {'target NLL/point':>17}")
+    for name, r in results.items():
+        print(f"{name:<6} {r['context_nll']:>18.3f} {r['target_nll']:>17.3f}")
+    print(f"{args.steps} steps per model, {seconds:.0f} s; figure: {args.out}")
+    if args.json:
+        summary = {"np": results["NP"], "anp": results["ANP"], "steps": args.steps, "seconds": round(seconds, 1)}
+        print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,855 @@
+"""data.py: everything the model learns from, on its way from disk to a training batch.
+
+    python data.py --make-toy DIR [--demos-per-task N]    # toy demos as LIBERO HDF5 (default 50 per task)
+    python data.py --stats DIR [DIR ...] [--filter-noops]  # dataset_statistics.json content of suites
+
+Read top to bottom:
+  1. dataset statistics and action normalisation (OpenVLA's BOUNDS_Q99, its gripper convention, the
+     no-op rule of its regenerated LIBERO data)
+  2. the image pipeline shared by training and evaluation (crop, resize, colour jitter, per-tower
+     normalisation)
+  3. writing LIBERO-layout HDF5 files, and the toy demos (`make_toy_demos`); the toy world itself
+     (tasks, expert, renderer, environment, benchmark) lives in toy_world.py and is re-exported here
+  4. readers: `LiberoSuite` (official and OpenVLA no_noops HDF5 layouts) and `LeRobotDataset` (GR00T's
+     LeRobot v2.0 layout), both lazy: actions in memory, images read on demand
+  5. the banks of paper sec. 3.2.2: the demo-level target/context split, `TargetBank` (one batch from
+     all target suites) and `ContextBank` (b_C samples from each context task every K steps)
+
+What it leaves out: TFDS/RLDS (OpenVLA's loader; we read the HDF5 files it was built from), replaying
+demos in the simulator (OpenVLA's no_noops regeneration replays without no-ops and drops failed replays;
+filtering here only drops the transitions), proprioception and wrist images (the model reads one camera).
+
+References: REFERENCE.md s.1 (statistics, normalisation, gripper), s.4 (augmentation, centre crop),
+s.5 (LIBERO HDF5 layout, no-op rule), s.6 (GR00T LeRobot layout); paper sec. 3.2.2 "Data Banks",
+"Training Protocols" (K = 200, b_C = 32); CONTRACT.md (the API below).
+
+Shape legend: B batch, N transitions, T steps of one demo, A action dims (7 one arm, 14 two),
+H W image size, S model image size.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from toy_world import (  # re-exported: the toy world is part of data.py's API (CONTRACT)
+    ACTION_DIM, N_INIT_STATES, TOY_AUX, TOY_IMAGE_SIZE, TOY_SUITES, ToyEnv, ToyExpert, aux_tasks, max_steps, run_expert,
+    sample_state, task_seed, toy_benchmark)
+
+__all__ = [  # the public API (CONTRACT.md), toy world names included
+    "DataError", "GRIPPER_DIMS", "compute_statistics", "normalize_actions", "unnormalize_actions", "gripper_to_model",
+    "noop_keep_mask", "dataset_statistics", "preprocess_images", "write_libero_hdf5", "make_toy_demos", "Sample",
+    "Episode", "LiberoSuite", "LeRobotDataset", "instruction_from_file_name", "open_toy_datasets", "close_files",
+    "DatasetView", "split_demos", "check_disjoint", "Batch", "TargetBank", "ContextBank", "TOY_IMAGE_SIZE",
+    "TOY_SUITES", "TOY_AUX", "N_INIT_STATES", "ToyExpert", "aux_tasks", "max_steps", "toy_benchmark"]
+
+
+class DataError(ValueError):
+    """Bad input: a one-line message naming the file (and key) and what was expected."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# 1. Statistics, normalisation, gripper convention, no-ops (REFERENCE s.1, s.5)
+
+GRIPPER_DIMS = {7: (6,), 14: (6, 13)}  # gripper entries of one- and two-arm actions (CONTRACT)
+NORM_EPS = 1e-8  # BOUNDS_Q99: 2 * (x - q01) / (q99 - q01 + 1e-8) - 1
+QUANTILES = (0.01, 0.99)  # q01 / q99: numpy quantile over all transitions (linear interpolation)
+NOOP_THRESHOLD = 1e-4  # OpenVLA's regenerate_libero_dataset.py: norm(a[:-1]) < 1e-4 is "no motion"
+
+
+def gripper_dims_for(width: int) -> tuple:
+    if width not in GRIPPER_DIMS:
+        raise DataError(f"action width {width}: expected one of {sorted(GRIPPER_DIMS)} (one arm or two)")
+    return GRIPPER_DIMS[width]
+
+
+def compute_statistics(actions: np.ndarray, num_trajectories: int, gripper_dims=None) -> dict:
+    """OpenVLA's per-dataset statistics of (N, A) actions in model convention; mask false on grippers."""
+    a = np.asarray(actions, dtype=np.float64)
+    if a.ndim != 2 or len(a) == 0:
+        raise DataError(f"statistics: actions of shape {a.shape}, expected (N > 0, A)")
+    dims = gripper_dims_for(a.shape[1]) if gripper_dims is None else tuple(gripper_dims)
+    mask = [d not in dims for d in range(a.shape[1])]
+    q01, q99 = np.quantile(a, QUANTILES, axis=0)
+    return {"action": {"mean": _floats(a.mean(0)), "std": _floats(a.std(0)), "min": _floats(a.min(0)),
+                       "max": _floats(a.max(0)), "q01": _floats(q01), "q99": _floats(q99), "mask": mask},
+            "num_transitions": int(len(a)), "num_trajectories": int(num_trajectories)}
+
+
+def _floats(v) -> list:  # JSON-ready
+    return [float(x) for x in v]
+
+
+def _bounds(action_stats: dict, width: int):
+    s = action_stats.get("action", action_stats)  # accept a key's value or its "action" entry
+    q01, q99 = np.asarray(s["q01"]), np.asarray(s["q99"])
+    if q01.shape != (width,):
+        raise DataError(f"statistics: {q01.size} action dims, the actions have {width}")
+    mask = np.asarray(s.get("mask", [True] * width), dtype=bool)
+    return q01, q99, mask, np.asarray(s["min"]) == np.asarray(s["max"])
+
+
+def normalize_actions(actions: np.ndarray, action_stats: dict) -> np.ndarray:  # (..., A) -> (..., A) in [-1, 1]
+    """BOUNDS_Q99 where mask is true; untouched where false (the gripper); dims with min == max -> 0
+    (OpenVLA's "map unused action dimensions to 0", applied after the mask, to every dim)."""
+    a = np.asarray(actions, dtype=np.float64)
+    q01, q99, mask, constant = _bounds(action_stats, a.shape[-1])
+    out = np.where(mask, np.clip(2 * (a - q01) / (q99 - q01 + NORM_EPS) - 1, -1, 1), a)
+    return np.where(constant, 0.0, out).astype(np.float32)
+
+
+def unnormalize_actions(actions: np.ndarray, action_stats: dict) -> np.ndarray:  # (..., A) -> (..., A)
+    """0.5 * (a + 1) * (q99 - q01) + q01 where mask is true (no epsilon, as upstream); else untouched."""
+    a = np.asarray(actions, dtype=np.float64)
+    q01, q99, mask, _ = _bounds(action_stats, a.shape[-1])
+    return np.where(mask, 0.5 * (a + 1) * (q99 - q01) + q01, a).astype(np.float32)
+
+
+def gripper_to_model(actions: np.ndarray) -> np.ndarray:  # (T, A) LIBERO convention -> model convention
+    """LIBERO's -1 open / +1 close -> OpenVLA's 1 open / 0 close: clip to [0, 1], then 1 - g."""
+    out = np.array(actions, dtype=np.float32)
+    for d in gripper_dims_for(out.shape[1]):
+        out[:, d] = 1.0 - np.clip(out[:, d], 0.0, 1.0)
+    return out
+
+
+def noop_keep_mask(actions: np.ndarray) -> np.ndarray:  # (T, A) LIBERO convention -> (T,) bool, True = kept
+    """OpenVLA's no-op rule: drop an action whose motion entries have norm < 1e-4 and whose gripper
+    entries equal those of the last KEPT action; with nothing kept yet, the norm test alone decides."""
+    actions = np.asarray(actions)
+    grip = list(gripper_dims_for(actions.shape[1]))
+    motion = np.delete(actions, grip, axis=1)
+    keep, last = np.zeros(len(actions), dtype=bool), None
+    for t, a in enumerate(actions):
+        still = np.linalg.norm(motion[t]) < NOOP_THRESHOLD
+        if not (still and (last is None or np.array_equal(a[grip], last[grip]))):
+            keep[t], last = True, a
+    return keep
+
+
+def dataset_statistics(datasets) -> dict:
+    """{dataset name: statistics}: the content of dataset_statistics.json (OpenVLA layout)."""
+    return {d.name: d.statistics() for d in datasets}
+
+
+# ----------------------------------------------------------------------------------------------------
+# 2. Image pipeline (REFERENCE s.3 resize and normalisation, s.4 augmentation and centre crop)
+
+CROP_AREA = 0.9  # random-resized-crop scale at training; the same area, centred, at evaluation
+BRIGHTNESS, CONTRAST, SATURATION, HUE = 0.2, (0.8, 1.2), (0.8, 1.2), 0.05  # OpenVLA's image_augment_kwargs
+
+
+def _rgb_to_hsv(x: torch.Tensor) -> torch.Tensor:  # (B, 3, H, W) in [0, 1] -> (B, 3, H, W) h, s, v in [0, 1]
+    r, g, b = x.unbind(1)
+    v, _ = x.max(1)
+    delta = v - x.min(1).values
+    s = torch.where(v > 0, delta / v.clamp_min(1e-12), torch.zeros_like(v))
+    d = delta.clamp_min(1e-12)
+    h = torch.where(v == r, (g - b) / d, torch.where(v == g, 2 + (b - r) / d, 4 + (r - g) / d))
+    h = torch.where(delta > 0, (h / 6) % 1.0, torch.zeros_like(h))
+    return torch.stack([h, s, v], 1)
+
+
+def _hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:  # (B, 3, H, W) -> (B, 3, H, W)
+    h, s, v = hsv.unbind(1)
+    i = torch.floor(h * 6)
+    f = h * 6 - i
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    sector = (i.long() % 6).unsqueeze(0)  # (1, B, H, W): which sixth of the hue circle
+
+    def pick(*candidates):  # the channel's value in each sector
+        return torch.stack(candidates).gather(0, sector)[0]
+
+    return torch.stack([pick(v, q, p, p, t, v), pick(t, v, v, q, p, p), pick(p, p, t, v, v, q)], 1)
+
+
+def _colour_jitter(x: torch.Tensor, generator) -> torch.Tensor:  # (B, 3, H, W) -> (B, 3, H, W)
+    """TF's random_brightness / contrast / saturation / hue in OpenVLA's order, one factor per image,
+    clipped to [0, 1] after each (dlimp's augment_image)."""
+    def u(lo, hi):  # (B, 1, 1, 1) uniform factors
+        return lo + (hi - lo) * torch.rand(x.shape[0], 1, 1, 1, generator=generator)
+
+    x = (x + u(-BRIGHTNESS, BRIGHTNESS)).clamp(0, 1)
+    mean = x.mean((2, 3), keepdim=True)  # tf.image.adjust_contrast: per image and channel
+    x = ((x - mean) * u(*CONTRAST) + mean).clamp(0, 1)
+    hsv = _rgb_to_hsv(x)
+    h = (hsv[:, :1] + u(-HUE, HUE)) % 1.0
+    s = (hsv[:, 1:2] * u(*SATURATION)).clamp(0, 1)
+    return _hsv_to_rgb(torch.cat([h, s, hsv[:, 2:]], 1)).clamp(0, 1)
+
+
+def _uint8_images(images) -> np.ndarray:  # -> (B, H, W, 3) uint8
+    arr = images.numpy() if isinstance(images, torch.Tensor) else np.asarray(images)
+    if arr.ndim == 3:
+        arr = arr[None]
+    if arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] != 3:
+        raise DataError(f"images: {arr.dtype} {tuple(arr.shape)}, expected uint8 (B, H, W, 3) or (H, W, 3)")
+    return arr
+
+
+def preprocess_images(images, size: int, means: list, stds: list, *, train: bool = False, center_crop: bool = True,
+                      generator: torch.Generator | None = None) -> torch.Tensor:  # -> (B, 3 * towers, S, S)
+    """uint8 upright images -> pixel values: crop (random at training, centred at evaluation) of 0.9 area,
+    bicubic antialiased resize to `size`, colour jitter (training), normalised once per vision tower."""
+    arr = _uint8_images(images)
+    if len(means) != len(stds) or not means:
+        raise DataError(f"preprocess_images: {len(means)} means and {len(stds)} stds, expected one pair per tower")
+    x = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float() / 255  # (B, 3, H, W)
+    B, _, H, W = x.shape
+    if train or center_crop:
+        ch, cw = round(H * math.sqrt(CROP_AREA)), round(W * math.sqrt(CROP_AREA))  # side * sqrt(0.9), square
+        if train:  # random_resized_crop(scale=[0.9, 0.9], ratio=[1, 1]): only the position is random
+            top = torch.randint(0, H - ch + 1, (B,), generator=generator).tolist()
+            left = torch.randint(0, W - cw + 1, (B,), generator=generator).tolist()
+        else:
+            top, left = [(H - ch) // 2] * B, [(W - cw) // 2] * B
+        x = torch.stack([x[i, :, t:t + ch, c:c + cw] for i, (t, c) in enumerate(zip(top, left))])
+    # Departure: OpenVLA's TF pipeline crops with crop_and_resize (bilinear, fractional box) after its
+    # resize; one integer crop + one bicubic resize here (the CONTRACT's pipeline), same area.
+    if x.shape[-2:] != (size, size):
+        x = F.interpolate(x, size=(size, size), mode="bicubic", antialias=True, align_corners=False).clamp(0, 1)
+    if train:
+        x = _colour_jitter(x, generator)
+    towers = [(x - torch.tensor(m).view(1, 3, 1, 1)) / torch.tensor(s).view(1, 3, 1, 1) for m, s in zip(means, stds)]
+    return torch.cat(towers, 1)  # DINO's channels first (CONTRACT: means/stds in tower order)
+
+
+# ----------------------------------------------------------------------------------------------------
+# 3. Writing LIBERO-layout HDF5; the toy demos
+
+IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
+IMAGE_COMPRESSION = "lzf"  # fast both ways; one chunk per frame so a random read decodes one frame
+
+
+def write_libero_hdf5(path, demos: list, problem_info: dict | None = None, env_args: dict | None = None,
+                      bddl_file_name: str = "") -> None:
+    """Write demos in LIBERO's layout: data/demo_i/{obs/..., actions, states, robot_states, rewards, dones}.
+    With `problem_info` the official file (data.attrs problem_info, env_args, bddl_file_name, num_demos,
+    total); without, OpenVLA's regenerated no_noops layout (no attributes). Atomic: temp file, rename."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        for i, demo in enumerate(demos):
+            g = data.create_group(f"demo_{i}")
+            g.attrs["num_samples"] = len(demo["actions"])  # robomimic's per-demo length
+            for key, value in demo["obs"].items():
+                value = np.asarray(value)
+                image = key in IMAGE_KEYS
+                g.create_dataset(f"obs/{key}", data=value, chunks=(1, *value.shape[1:]) if image else None,
+                                 compression=IMAGE_COMPRESSION if image else None)
+            for key in ("actions", "states", "robot_states", "rewards", "dones"):
+                if key in demo:
+                    g.create_dataset(key, data=np.asarray(demo[key]))
+        if problem_info is not None:
+            data.attrs["problem_info"] = json.dumps(problem_info)
+            data.attrs["env_args"] = json.dumps(env_args or {})
+            data.attrs["bddl_file_name"] = bddl_file_name
+            data.attrs["num_demos"] = len(demos)
+            data.attrs["total"] = int(sum(len(d["actions"]) for d in demos))
+    os.replace(tmp, path)
+
+
+def _toy_demo(record: dict) -> dict:
+    """A recorded expert episode -> LIBERO's demo arrays (obs before each action, aligned with it)."""
+    frames, n_arms = record["obs"], len(record["actions"][0]) // ACTION_DIM
+
+    def per_arm(key):  # (T, n_arms * width): both arms side by side, as in the 14-D action
+        return np.stack([np.concatenate([o[f"robot{k}_{key}"] for k in range(n_arms)]) for o in frames])
+
+    ee_pos = per_arm("eef_pos")
+    ee_ori = np.zeros_like(ee_pos)  # axis-angle of the constant eef quaternion
+    T = len(frames)
+    rewards = np.zeros(T, dtype=np.uint8)
+    rewards[-1] = 1  # LIBERO: reward and done only on the last (successful) step
+    return {"obs": {"agentview_rgb": np.stack([o["agentview_image"] for o in frames]),
+                    "eye_in_hand_rgb": np.stack([o["robot0_eye_in_hand_image"] for o in frames]),
+                    "gripper_states": per_arm("gripper_qpos"), "joint_states": per_arm("joint_pos"),
+                    "ee_pos": ee_pos, "ee_ori": ee_ori, "ee_states": np.concatenate([ee_pos, ee_ori], 1)},
+            "actions": np.stack(record["actions"]), "states": np.stack(record["states"]),
+            "robot_states": np.concatenate([per_arm("gripper_qpos"), ee_pos, per_arm("eef_quat")], 1),
+            "rewards": rewards, "dones": rewards.copy()}
+
+
+def make_toy_demos(out_dir, n_per_task: int = 50, aux: bool = True, progress: bool = True) -> None:
+    """Expert demos of every toy task as LIBERO-layout HDF5: out_dir/<suite>/<task>_demo.hdf5 and
+    out_dir/toy_aux/<task>_demo.hdf5. Demo layouts are fresh random ones (seeded per task), not the 50
+    evaluation initial states, as in LIBERO."""
+    from tqdm import tqdm
+
+    suites = TOY_SUITES + ((TOY_AUX,) if aux else ())
+    tasks = [task for suite in suites for task in toy_benchmark(suite).tasks]
+    bar = tqdm(total=len(tasks) * n_per_task, desc="toy demos", unit="demo", disable=not progress)
+    for task in tasks:
+        env, expert = ToyEnv(task, TOY_IMAGE_SIZE), ToyExpert(seed=task_seed(task, "expert"))
+        rng = np.random.default_rng(task_seed(task, "demo"))
+        demos = []
+        for _ in range(n_per_task):
+            obs = env.set_init_state(sample_state(task, rng))
+            record = run_expert(env, expert, max_steps(task.suite), obs=obs)
+            if not record["success"]:
+                raise RuntimeError(f"{task.name}: the expert failed within {max_steps(task.suite)} steps")
+            demos.append(_toy_demo(record))
+            bar.update()
+        folder = Path(out_dir) / task.suite
+        folder.mkdir(parents=True, exist_ok=True)
+        env_args = {"type": 1, "env_name": "ToyEnv", "problem_name": task.name, "bddl_file": task.bddl_file,
+                    "env_kwargs": {"camera_heights": TOY_IMAGE_SIZE, "camera_widths": TOY_IMAGE_SIZE}}
+        problem_info = {"problem_name": task.name, "domain_name": "toy_world", "language_instruction": task.language}
+        write_libero_hdf5(folder / f"{task.name}_demo.hdf5", demos, problem_info, env_args,
+                          f"{task.problem_folder}/{task.bddl_file}")
+    bar.close()
+
+
+# ----------------------------------------------------------------------------------------------------
+# 4. Readers: actions in memory (needed for statistics anyway), images read lazily per batch
+
+@dataclass
+class Sample:
+    image: np.ndarray  # (H, W, 3) uint8, upright
+    instruction: str
+    action: np.ndarray  # (A,) float32, model convention (gripper 1 open, 0 close)
+    task: str
+    dataset: str
+
+
+@dataclass
+class Episode:
+    source: str  # the file holding it (HDF5 file, or the LeRobot video)
+    key: str  # demo group ("demo_3") or LeRobot episode index
+    task: str
+    instruction: str
+    frames: np.ndarray  # (T,) frame indices kept (no-op filtering drops some), into the stored sequence
+    times: np.ndarray | None = None  # (T_stored,) LeRobot: the timestamp of each row, to find its video frame
+
+
+class EpisodeDataset:
+    """Common part of both readers: `actions` (N, A) and the (episode, frame) index of every transition
+    in memory; `load` reads the images of a batch, grouped by episode."""
+
+    name: str
+    episodes: list
+
+    def _index(self, episodes: list, actions: list) -> None:
+        self.episodes = episodes
+        self.actions = np.concatenate(actions).astype(np.float32)  # (N, A)
+        self.action_dim = self.actions.shape[1]
+        self.episode_of = np.concatenate([np.full(len(e.frames), i) for i, e in enumerate(episodes)])  # (N,)
+        self.frame_of = np.concatenate([e.frames for e in episodes])  # (N,)
+        self._statistics = None
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def __getitem__(self, i: int) -> Sample:
+        images, instructions, actions, tasks = self.load([i])
+        return Sample(images[0], instructions[0], actions[0], tasks[0], self.name)
+
+    def load(self, indices) -> tuple:  # -> images (n, H, W, 3) upright, instructions, actions (n, A), tasks
+        idx = np.asarray(indices, dtype=int)
+        pairs = list(zip(self.episode_of[idx].tolist(), self.frame_of[idx].tolist()))  # (episode, frame) each
+        wanted: dict = {}
+        for e, t in pairs:
+            wanted.setdefault(e, set()).add(t)
+        frames = {}
+        for e, ts in wanted.items():  # one read per episode, its frames in increasing order
+            ts = sorted(ts)
+            frames.update(((e, t), img) for t, img in zip(ts, self._frames(self.episodes[e], np.array(ts))))
+        eps = [self.episodes[e] for e, _ in pairs]
+        return (np.stack([frames[p] for p in pairs]), [e.instruction for e in eps], self.actions[idx],
+                [e.task for e in eps])
+
+    def statistics(self) -> dict:
+        if self._statistics is None:
+            self._statistics = compute_statistics(self.actions, len(self.episodes))
+        return self._statistics
+
+    def _frames(self, episode: Episode, frames: np.ndarray) -> list:  # sorted unique -> n x (H, W, 3) upright
+        raise NotImplementedError
+
+
+# Open handles, per process (a forked DataLoader worker opens its own): (pid, path) -> h5py.File and
+# (pid, path, key) -> h5py.Dataset. Looking a dataset up by path costs about ten times reading one frame.
+_H5_FILES: dict = {}
+_H5_DATASETS: dict = {}
+
+
+def _h5(path: str) -> h5py.File:
+    key = (os.getpid(), path)
+    if key not in _H5_FILES:
+        try:
+            _H5_FILES[key] = h5py.File(path, "r")
+        except OSError as e:
+            raise DataError(f"{path}: not a readable HDF5 file ({str(e).splitlines()[0]}); "
+                            f"expected a LIBERO *_demo.hdf5") from None
+    return _H5_FILES[key]
+
+
+def _h5_frames(path: str, key: str):
+    k = (os.getpid(), path, key)
+    if k not in _H5_DATASETS:
+        _H5_DATASETS[k] = _h5(path)[key]
+    return _H5_DATASETS[k]
+
+
+def close_files() -> None:
+    """Close the cached HDF5 handles of this process (before rewriting a file, or at exit)."""
+    for k in [k for k in _H5_DATASETS if k[0] == os.getpid()]:
+        del _H5_DATASETS[k]
+    for k in [k for k in _H5_FILES if k[0] == os.getpid()]:
+        _H5_FILES.pop(k).close()
+
+
+def _h5_dataset(path: str, f: h5py.File, key: str):
+    if not isinstance(f.get(key), h5py.Dataset):
+        raise DataError(f"{path}: missing dataset {key} (expected LIBERO's data/demo_i/... layout)")
+    return f[key]
+
+
+def instruction_from_file_name(path) -> str:
+    """OpenVLA's no_noops files carry no attributes: the words after 'SCENE<k>_', before '_demo.hdf5'."""
+    stem = Path(path).name.removesuffix(".hdf5").removesuffix("_demo")
+    m = re.search(r"SCENE\d+_(.*)$", stem)
+    return (m.group(1) if m else stem).replace("_", " ")
+
+
+class LiberoSuite(EpisodeDataset):
+    """A LIBERO suite: a directory of *_demo.hdf5 files (or one such file), official or no_noops layout.
+    Images are stored as rendered (upside down) and come back upright; actions in model convention."""
+
+    def __init__(self, path, name: str | None = None, filter_noops: bool = False):
+        path = Path(path)
+        if path.is_dir():
+            files = sorted(path.glob("*_demo.hdf5"))
+            if not files:
+                raise DataError(f"{path}: no *_demo.hdf5 files (expected a LIBERO suite directory)")
+        elif path.is_file():
+            files = [path]
+        else:
+            raise DataError(f"{path}: no such file or directory (expected a LIBERO suite directory)")
+        self.name = name or (path.name if path.is_dir() else Path(path).name.removesuffix("_demo.hdf5"))
+        self.filter_noops = filter_noops
+        self.image_shape = None
+        episodes, actions = [], []
+        for file in files:
+            self._read_file(str(file), episodes, actions)
+        self._index(episodes, actions)
+
+    def _read_file(self, path: str, episodes: list, actions: list) -> None:
+        f = _h5(path)
+        if not isinstance(f.get("data"), h5py.Group):
+            raise DataError(f"{path}: no group 'data' (expected LIBERO's data/demo_i layout)")
+        attrs = f["data"].attrs
+        if "problem_info" in attrs:
+            try:
+                instruction = json.loads(attrs["problem_info"])["language_instruction"]
+            except (ValueError, KeyError, TypeError):
+                raise DataError(f"{path}: data.attrs['problem_info'] is not JSON with 'language_instruction'") from None
+        else:
+            instruction = instruction_from_file_name(path)
+        demos = sorted((k for k in f["data"] if re.fullmatch(r"demo_\d+", k)), key=lambda k: int(k[5:]))
+        if not demos:
+            raise DataError(f"{path}: no data/demo_i groups")
+        task = Path(path).name.removesuffix("_demo.hdf5")
+        width = actions[0].shape[1] if actions else None
+        for key in demos:
+            a_key, i_key = f"data/{key}/actions", f"data/{key}/obs/agentview_rgb"
+            a = _h5_dataset(path, f, a_key)[()]
+            img = _h5_dataset(path, f, i_key)
+            if a.ndim != 2 or len(a) == 0 or a.shape[1] not in GRIPPER_DIMS or (width and a.shape[1] != width):
+                expected = f"(T, {width}) like the suite's other demos" if width else "(T, 7) or (T, 14), T > 0"
+                raise DataError(f"{path}: {a_key} has shape {a.shape}, expected {expected}")
+            width = a.shape[1]
+            if not np.all(np.isfinite(a)):
+                t = int(np.flatnonzero(~np.all(np.isfinite(a), axis=1))[0])
+                raise DataError(f"{path}: {a_key} has NaN or infinite values (first at step {t}), expected finite")
+            if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3 or len(img) != len(a):
+                raise DataError(f"{path}: {i_key} is {img.dtype} {img.shape}, expected uint8 ({len(a)}, H, W, 3)")
+            if self.image_shape and img.shape[1:] != self.image_shape:
+                raise DataError(f"{path}: {i_key} frames are {img.shape[1:3]}, expected {self.image_shape[:2]} "
+                                f"like the suite's other demos")
+            self.image_shape = img.shape[1:]
+            keep = noop_keep_mask(a) if self.filter_noops else np.ones(len(a), dtype=bool)
+            episodes.append(Episode(path, key, task, instruction, np.flatnonzero(keep)))
+            actions.append(gripper_to_model(a[keep]))
+
+    def _frames(self, episode: Episode, frames: np.ndarray) -> list:
+        key = f"data/{episode.key}/obs/agentview_rgb"
+        try:  # one read per frame: h5py's fancy indexing costs more than a chunk's decompression
+            ds = _h5_frames(episode.source, key)
+            return [ds[int(t)][::-1, ::-1] for t in frames]  # undo robosuite's upside-down render (REFERENCE s.5)
+        except OSError as e:
+            raise DataError(f"{episode.source}: reading {key} failed ({str(e).splitlines()[0]})") from None
+
+
+def open_toy_datasets(root, aux_setting: str = "none", filter_noops: bool = False) -> tuple:
+    """({suite: LiberoSuite} for the four toy suites, {aux task: LiberoSuite}) from make_toy_demos' folder."""
+    root = Path(root)
+    missing = [s for s in TOY_SUITES if not (root / s).is_dir()]
+    if missing:
+        raise DataError(f"{root}: no {', '.join(missing)} (run python data.py --make-toy {root})")
+    suites = {s: LiberoSuite(root / s, filter_noops=filter_noops) for s in TOY_SUITES}
+    aux = {t: LiberoSuite(root / TOY_AUX / f"{t}_demo.hdf5") for t in aux_tasks(aux_setting)}
+    return suites, aux
+
+
+# GR00T action slices (meta/modality.json "action" keys), per arm: end-effector position (3),
+# rotation (3), gripper (1). Single arm: single_panda_gripper.*; two arms: bimanual_panda_gripper.*.
+GR00T_ARMS = {"single": (("end_effector_position", "end_effector_rotation", "gripper_close"),),
+              "bimanual": (("left_arm_eef_pos", "left_arm_eef_rot", "left_gripper_close"),
+                           ("right_arm_eef_pos", "right_arm_eef_rot", "right_gripper_close"))}
+ARM_SLICE_WIDTHS = (3, 3, 1)
+GR00T_GRIPPER_RANGE = (-1.0, 1.0)  # (open, close) values of gripper_close (unverified: robosuite's convention)
+
+
+class LeRobotDataset(EpisodeDataset):
+    """A LeRobot v2.0 dataset (GR00T's layout: meta/info.json, meta/modality.json, meta/episodes.jsonl,
+    meta/tasks.jsonl, data/chunk-*/episode_*.parquet, videos/chunk-*/<video key>/episode_*.mp4).
+    Actions: the arms' eef position, rotation and gripper slices, 7 or 14 wide, gripper mapped to LIBERO's
+    convention by `gripper_range` and then to the model's; images: the video frame at each row's timestamp."""
+
+    def __init__(self, root, name: str | None = None, video_key: str | None = None, arms=None,
+                 gripper_range=GR00T_GRIPPER_RANGE, max_episodes: int | None = None):
+        try:
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise DataError("LeRobotDataset needs pyarrow (pip install pyarrow)") from None
+        root = Path(root)
+        self.root, self.name = root, name or root.name
+        info = self._json(root / "meta" / "info.json")
+        for key in ("fps", "data_path", "video_path"):
+            if key not in info:
+                raise DataError(f"{root}/meta/info.json: no {key!r} (expected LeRobot v2.0's info)")
+        modality = self._json(root / "meta" / "modality.json") if (root / "meta" / "modality.json").is_file() else {}
+        tasks = {r["task_index"]: r["task"] for r in self._jsonl(root / "meta" / "tasks.jsonl")}
+        videos = modality.get("video") or {k: {"original_key": k} for k, v in info.get("features", {}).items()
+                                           if v.get("dtype") == "video"}
+        if not videos:
+            raise DataError(f"{root}/meta: no video features (expected a camera in info.json or modality.json)")
+        short = video_key or next(iter(videos))
+        self.video_key = videos.get(short, {"original_key": short}).get("original_key", short)
+        slices = self._action_slices(root, modality, arms)
+        lang = modality.get("annotation", {}).get("human.action.task_description", {})
+        lang_column = lang.get("original_key", "annotation.human.action.task_description")
+        self.fps, self._gripper = float(info["fps"]), gripper_range
+        episodes, actions = [], []
+        for row in self._jsonl(root / "meta" / "episodes.jsonl")[:max_episodes]:
+            e = int(row["episode_index"])
+            chunk = e // int(info.get("chunks_size", 1000))
+            parquet = root / info["data_path"].format(episode_chunk=chunk, episode_index=e)
+            try:
+                table = pq.read_table(parquet)
+            except (OSError, ValueError) as err:
+                raise DataError(f"{parquet}: unreadable parquet ({str(err).splitlines()[0]})") from None
+            a = self._actions(parquet, table, slices)
+            if "timestamp" not in table.column_names:
+                raise DataError(f"{parquet}: no column 'timestamp' (expected one per row, to find its frame)")
+            column = lang_column if lang_column in table.column_names else "task_index"
+            task_ids = table.column(column).to_numpy() if column in table.column_names else None
+            text = self._instruction(root, tasks, task_ids, row)
+            video = root / info["video_path"].format(episode_chunk=chunk, video_key=self.video_key, episode_index=e)
+            times = table.column("timestamp").to_numpy().astype(np.float64)
+            episodes.append(Episode(str(video), str(e), self.name, text, np.arange(len(a)), times))
+            actions.append(a)
+        if not episodes:
+            raise DataError(f"{root}/meta/episodes.jsonl: no episodes")
+        self._index(episodes, actions)
+
+    @staticmethod
+    def _instruction(root: Path, tasks: dict, task_ids, row: dict) -> str:
+        """The episode's text: its first row's task index into tasks.jsonl, else episodes.jsonl's 'tasks'."""
+        if task_ids is None:
+            return (row.get("tasks") or [""])[0]
+        if int(task_ids[0]) not in tasks:
+            raise DataError(f"{root}/meta/tasks.jsonl: no task_index {int(task_ids[0])} "
+                            f"(episode {row['episode_index']} refers to it)")
+        return tasks[int(task_ids[0])]
+
+    @staticmethod
+    def _json(path: Path) -> dict:
+        if not path.is_file():
+            raise DataError(f"{path.parent.parent}: missing meta/{path.name} (expected a LeRobot v2.0 dataset)")
+        try:
+            return json.loads(path.read_text())
+        except ValueError as e:
+            raise DataError(f"{path}: not JSON ({e})") from None
+
+    @staticmethod
+    def _jsonl(path: Path) -> list:
+        if not path.is_file():
+            raise DataError(f"{path.parent.parent}: missing meta/{path.name} (expected a LeRobot v2.0 dataset)")
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+    @staticmethod
+    def _action_slices(root: Path, modality: dict, arms) -> list:  # -> [(column, start, end)] per arm entry
+        table = modality.get("action", {})
+        if not table:  # plain LeRobot: the whole action column, already [pos, rot, grip] per arm
+            return None
+        if arms is None:
+            arms = next((v for v in GR00T_ARMS.values() if all(k in table for arm in v for k in arm)), None)
+            if arms is None:
+                raise DataError(f"{root}/meta/modality.json: action keys {sorted(table)}, expected "
+                                f"{' or '.join(str([k for a in v for k in a]) for v in GR00T_ARMS.values())}")
+        out = []
+        for arm in arms:
+            for key, width in zip(arm, ARM_SLICE_WIDTHS):
+                if key not in table:
+                    raise DataError(f"{root}/meta/modality.json: no action key {key!r}")
+                s = table[key]
+                if s["end"] - s["start"] != width:
+                    raise DataError(f"{root}/meta/modality.json: action.{key} is {s['end'] - s['start']} wide, "
+                                    f"expected {width}")
+                out.append((s.get("original_key", "action"), s["start"], s["end"]))
+        return out
+
+    def _actions(self, parquet: Path, table, slices) -> np.ndarray:  # -> (T, A) model convention
+        columns = {}
+        for column in {s[0] for s in slices} if slices else {"action"}:
+            if column not in table.column_names:
+                raise DataError(f"{parquet}: no column {column!r}")
+            flat = table.column(column).combine_chunks()
+            columns[column] = flat.flatten().to_numpy().reshape(len(table), -1).astype(np.float64)
+        raw = np.concatenate([columns[c][:, s:e] for c, s, e in slices], 1) if slices else columns["action"]
+        if raw.shape[1] not in GRIPPER_DIMS:
+            raise DataError(f"{parquet}: actions are {raw.shape[1]} wide, expected 7 or 14 (one or two arms)")
+        if not np.all(np.isfinite(raw)):
+            raise DataError(f"{parquet}: action has NaN or infinite values, expected finite")
+        opened, closed = self._gripper
+        for d in GRIPPER_DIMS[raw.shape[1]]:
+            raw[:, d] = 2 * (raw[:, d] - opened) / (closed - opened) - 1  # -> LIBERO's -1 open / +1 close
+        return gripper_to_model(raw)
+
+    def _frames(self, episode: Episode, frames: np.ndarray) -> list:
+        """Decode from the keyframe before the first wanted timestamp; match frames within half a period."""
+        import av
+
+        wanted = episode.times[frames]  # (n,) seconds, increasing
+        tolerance, out = 0.5 / self.fps, []
+        try:
+            with av.open(episode.source) as container:
+                stream = container.streams.video[0]
+                container.seek(int(wanted[0] / stream.time_base), stream=stream, backward=True, any_frame=False)
+                for frame in container.decode(stream):  # earlier frames are skipped; a matching one taken
+                    while len(out) < len(wanted) and abs(frame.time - wanted[len(out)]) <= tolerance:
+                        out.append(frame.to_ndarray(format="rgb24"))
+                    if len(out) == len(wanted) or frame.time > wanted[len(out)] + tolerance:
+                        break
+        except (OSError, av.error.FFmpegError) as e:
+            raise DataError(f"{episode.source}: unreadable video ({str(e).splitlines()[0]})") from None
+        if len(out) < len(wanted):
+            raise DataError(f"{episode.source}: no frame at t = {wanted[len(out)]:.3f} s (expected one per row)")
+        return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# 5. Banks (paper sec. 3.2.2): target/context split, TargetBank, ContextBank
+
+Y_WIDTH = 14  # context actions are padded to the widest action (bimanual) with a mask (DESIGN "MAR")
+
+
+class DatasetView:
+    """Some episodes of a dataset (a target or context set). Statistics stay the whole dataset's, so the
+    target and context sets of a suite normalise alike."""
+
+    def __init__(self, dataset: EpisodeDataset, episodes):
+        self.dataset, self.name, self.action_dim = dataset, dataset.name, dataset.action_dim
+        self.episode_ids = np.asarray(sorted(episodes), dtype=int)
+        self.indices = np.flatnonzero(np.isin(dataset.episode_of, self.episode_ids))  # (n,) into the dataset
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> Sample:
+        return self.dataset[int(self.indices[i])]
+
+    def load(self, positions) -> tuple:
+        return self.dataset.load(self.indices[np.asarray(positions, dtype=int)])
+
+    def statistics(self) -> dict:
+        return self.dataset.statistics()
+
+    def demos(self) -> set:
+        return {(self.dataset.episodes[e].source, self.dataset.episodes[e].key) for e in self.episode_ids}
+
+
+def check_disjoint(a: DatasetView, b: DatasetView) -> None:
+    """No demonstration in both sets (the paper's 'non-overlapped context sets and target sets')."""
+    both = a.demos() & b.demos()
+    if both:
+        source, key = sorted(both)[0]
+        raise DataError(f"{source}: {key} is in both the {a.name} target and context sets ({len(both)} demos)")
+
+
+def split_demos(dataset: EpisodeDataset, context_fraction: float, seed: int) -> tuple:
+    """(target view, context view): per task, round(fraction * demos) random demos go to the context set."""
+    if not 0.0 <= context_fraction <= 1.0:
+        raise DataError(f"context_fraction {context_fraction}: expected a fraction in [0, 1]")
+    tasks = sorted({e.task for e in dataset.episodes})
+    context = []
+    for t, task in enumerate(tasks):  # seeded by (seed, task position): the split ignores file order
+        ids = [i for i, e in enumerate(dataset.episodes) if e.task == task]
+        order = np.random.default_rng([seed, t]).permutation(len(ids))
+        context += [ids[i] for i in order[:round(context_fraction * len(ids))]]
+    target = sorted(set(range(len(dataset.episodes))) - set(context))
+    views = DatasetView(dataset, target), DatasetView(dataset, context)
+    check_disjoint(*views)
+    return views
+
+
+@dataclass
+class Batch:
+    images: np.ndarray  # (B, H, W, 3) uint8, upright
+    instructions: list
+    actions: np.ndarray  # (B, A_max) float32, normalised with each sample's own dataset statistics, zero-padded
+    action_mask: np.ndarray  # (B, A_max) bool, True on the sample's real action dims
+    datasets: list  # statistics key of each sample
+    tasks: list  # task name of each sample (LIBERO file stem)
+
+
+def _resize_uint8(images: np.ndarray, shape) -> np.ndarray:  # (n, h, w, 3) -> (n, H, W, 3)
+    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float()
+    x = F.interpolate(x, size=tuple(shape), mode="bilinear", antialias=True, align_corners=False)
+    return x.round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
+
+
+def _make_batch(parts: list, width: int) -> Batch:
+    """parts: [(dataset or view, positions)] -> one Batch; images of another size are resized to the first's."""
+    images, instructions, actions, masks, names, tasks = [], [], [], [], [], []
+    for ds, positions in parts:
+        img, text, act, task = ds.load(positions)
+        if images and img.shape[1:] != images[0].shape[1:]:
+            img = _resize_uint8(img, images[0].shape[1:3])
+        y = np.zeros((len(act), width), dtype=np.float32)
+        y[:, :act.shape[1]] = normalize_actions(act, ds.statistics())
+        m = np.zeros((len(act), width), dtype=bool)
+        m[:, :act.shape[1]] = True
+        images.append(img)
+        instructions.extend(text)
+        actions.append(y)
+        masks.append(m)
+        names.extend([ds.name] * len(act))
+        tasks.extend(task)
+    return Batch(np.concatenate(images), instructions, np.concatenate(actions), np.concatenate(masks), names, tasks)
+
+
+class TargetBank:
+    """Batches from all target sets at once (or one: the EACH ablation; or with auxiliary tasks: the
+    "SFT + aux" baseline), every transition equally likely: a seeded permutation per epoch over their
+    union, dealt to ranks round-robin (rank r takes positions r, r + world_size, ...)."""
+
+    def __init__(self, datasets, batch_size: int, seed: int, rank: int = 0, world_size: int = 1):
+        self.datasets = list(datasets.values()) if isinstance(datasets, dict) else list(datasets)
+        self.sizes = np.array([len(d) for d in self.datasets])
+        if not self.datasets or self.sizes.sum() < batch_size * world_size:
+            raise DataError(f"TargetBank: {self.sizes.sum()} transitions, expected at least batch_size x "
+                            f"world_size = {batch_size * world_size}")
+        self.batch_size, self.seed, self.rank, self.world_size = batch_size, seed, rank, world_size
+        self.width = max(d.action_dim for d in self.datasets)
+        self.epoch, self.cursor, self._shard = 0, 0, None
+
+    def _positions(self, epoch: int) -> np.ndarray:  # this rank's share of the epoch's permutation
+        """Cut to a multiple of world_size, so every rank's share is equally long and the ranks roll over
+        to the next epoch together (DistributedSampler's drop_last)."""
+        order = np.random.default_rng([self.seed, epoch]).permutation(self.sizes.sum())
+        return order[:len(order) - len(order) % self.world_size][self.rank::self.world_size]
+
+    def next_batch(self) -> Batch:
+        picked = []
+        while len(picked) < self.batch_size:
+            if self._shard is None:
+                self._shard = self._positions(self.epoch)
+            take = self._shard[self.cursor:self.cursor + self.batch_size - len(picked)]
+            picked.extend(take)
+            self.cursor += len(take)
+            if self.cursor >= len(self._shard):
+                self.epoch, self.cursor, self._shard = self.epoch + 1, 0, None
+        starts = np.concatenate([[0], np.cumsum(self.sizes)])
+        which = np.searchsorted(starts, picked, side="right") - 1  # (B,) dataset of each position
+        parts = [(self.datasets[k], np.asarray(picked)[which == k] - starts[k]) for k in np.unique(which)]
+        return _make_batch(parts, self.width)
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.epoch, "cursor": self.cursor, "seed": self.seed, "sizes": self.sizes.tolist()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["seed"] != self.seed or state["sizes"] != self.sizes.tolist():
+            raise DataError(f"TargetBank state for seed {state['seed']} and sizes {state['sizes']}, this bank has "
+                            f"seed {self.seed} and sizes {self.sizes.tolist()}")
+        self.epoch, self.cursor, self._shard = state["epoch"], state["cursor"], None
+
+
+class ContextBank:
+    """The context sets plus auxiliary tasks. Every K steps, `draw` takes b_C samples from EACH context task
+    (paper: K = 200, b_C = 32). Draw d is seeded by (seed, d) alone: every rank draws the same samples and
+    a resumed run, given its draw count back, draws what it would have."""
+
+    def __init__(self, datasets: dict, b_C: int, K: int, seed: int, y_width: int = Y_WIDTH):
+        if K < 1 or b_C < 1:
+            raise DataError(f"ContextBank: K = {K}, b_C = {b_C}, expected both >= 1")
+        empty = [n for n, d in datasets.items() if len(d) == 0]
+        if empty or not datasets:
+            raise DataError(f"ContextBank: no samples in context task(s) {empty or '(none given)'}")
+        self.datasets, self.b_C, self.K, self.seed, self.y_width = dict(datasets), b_C, K, seed, y_width
+        self.draws = 0
+
+    def due(self, step: int) -> bool:
+        return step % self.K == 0
+
+    def draw(self) -> Batch:  # -> b_C x len(datasets) samples, grouped by context task in dict order
+        rng = np.random.default_rng([self.seed, self.draws])
+        parts = [(d, rng.choice(len(d), size=self.b_C, replace=len(d) < self.b_C)) for d in self.datasets.values()]
+        self.draws += 1
+        return _make_batch(parts, self.y_width)
+
+    def state_dict(self) -> dict:
+        return {"draws": self.draws, "seed": self.seed, "b_C": self.b_C, "tasks": list(self.datasets)}
+
+    def load_state_dict(self, state: dict) -> None:
+        mine = {"seed": self.seed, "b_C": self.b_C, "tasks": list(self.datasets)}
+        theirs = {k: state[k] for k in mine}
+        if theirs != mine:
+            raise DataError(f"ContextBank state is for {theirs}, this bank is {mine}")
+        self.draws = int(state["draws"])
+
+
+# ----------------------------------------------------------------------------------------------------
+# Command line
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--make-toy", metavar="DIR", help="write toy demos (LIBERO HDF5) under DIR")
+    p.add_argument("--demos-per-task", type=int, default=50, help="demos per toy task (default 50, as LIBERO)")
+    p.add_argument("--no-aux", action="store_true", help="skip the auxiliary tasks")
+    p.add_argument("--stats", nargs="+", metavar="DIR", help="print dataset statistics (JSON) of LIBERO suites")
+    p.add_argument("--filter-noops", action="store_true", help="with --stats: drop no-op actions first")
+    args = p.parse_args(argv)
+    if not (args.make_toy or args.stats):
+        p.error("nothing to do: give --make-toy DIR or --stats DIR")
+    if args.demos_per_task < 1:
+        p.error(f"--demos-per-task {args.demos_per_task}: expected >= 1")
+    try:
+        if args.make_toy:
+            make_toy_demos(args.make_toy, args.demos_per_task, aux=not args.no_aux)
+        if args.stats:
+            print(json.dumps(dataset_statistics(LiberoSuite(d, filter_noops=args.filter_noops) for d in args.stats),
+                             indent=2))
+    except DataError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,411 @@
+"""Checkpoint files: a streaming safetensors reader, strict key tables, atomic writes, the OpenVLA layout.
+
+What lives here (metavla.py calls it; it holds no model code):
+  1. reading and writing safetensors (single file or shards + `model.safetensors.index.json`), reading
+     tensor by tensor straight into freshly allocated memory, so loading 15 GB of bf16 weights needs
+     about 15 GB of RAM and no more (a memory map would add the mapped shard on top);
+  2. `load_into`: build a model on the meta device, then fill every parameter from the files through an
+     explicit key table: each checkpoint key is consumed or skipped *by name*; a key that is unexpected,
+     missing or of the wrong shape is an error naming it (STYLE.md, principle 5);
+  3. atomic checkpoint directories (write into a temporary directory, then rename);
+  4. the OpenVLA HF directory (`openvla/openvla-7b` and its LIBERO fine-tunes, REFERENCE s.3): config
+     mapping, the timm-id table and the key table.
+
+Key tables are lists of (checkpoint key template, our parameter name template or None). In templates
+`{}` stands for a block/layer index and a trailing `*` matches any suffix; None means "skipped on
+purpose" and the table says why next to it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import struct
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, truncated or does not match the model; the message names the file/key."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# 1. safetensors, read and written by hand (format: u64 header length, JSON header, raw little-endian data)
+
+_DTYPES = {"F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16,
+           "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
+           "BOOL": torch.bool}
+INDEX_FILE = "model.safetensors.index.json"
+
+
+def read_json(path: Path) -> dict:
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing") from None
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+
+
+def write_json(path: Path, obj) -> None:
+    Path(path).write_text(json.dumps(obj, indent=2) + "\n")
+
+
+def read_header(path: Path) -> tuple[dict, int]:
+    """The tensor table of one safetensors file and the byte offset where its data starts."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        raw = f.read(8)
+        n = struct.unpack("<Q", raw)[0] if len(raw) == 8 else -1
+        if n < 0 or 8 + n > size:
+            raise CheckpointError(f"{path}: truncated or not a safetensors file (header of {n} bytes, file of {size})")
+        try:
+            header = json.loads(f.read(n))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise CheckpointError(f"{path}: corrupt safetensors header") from None
+    header.pop("__metadata__", None)
+    end = max((info["data_offsets"][1] for info in header.values()), default=0)
+    if 8 + n + end > size:
+        raise CheckpointError(f"{path}: truncated: its header promises {8 + n + end} bytes, the file has {size}")
+    return header, 8 + n
+
+
+def read_tensor(f, info: dict, data_start: int) -> torch.Tensor:
+    """Read one tensor from an open file into a new CPU tensor of the stored dtype."""
+    t = torch.empty(info["shape"], dtype=_DTYPES[info["dtype"]])
+    begin, end = info["data_offsets"]
+    if t.numel():
+        f.seek(data_start + begin)
+        f.readinto(t.view(-1).view(torch.uint8).numpy()[: end - begin])
+    return t
+
+
+def checkpoint_files(path: Path) -> list[Path]:
+    """The weight files of a checkpoint directory: the shards its index names, or model.safetensors."""
+    path = Path(path)
+    weight_map = read_weight_map(path)
+    files = [path / name for name in dict.fromkeys(weight_map.values())] if weight_map else [path / "model.safetensors"]
+    for file in files:
+        if not file.exists():
+            raise CheckpointError(f"{file}: missing (expected a safetensors weight file)")
+    return files
+
+
+def read_weight_map(path: Path) -> dict | None:
+    """{key: shard file name} from model.safetensors.index.json, or None for a single-file checkpoint."""
+    if not (path / INDEX_FILE).exists():
+        return None
+    index = read_json(path / INDEX_FILE)
+    if not isinstance(index.get("weight_map"), dict):
+        raise CheckpointError(f"{path / INDEX_FILE}: no 'weight_map' object")
+    return index["weight_map"]
+
+
+def stored_dtype(files: list[Path]) -> torch.dtype:
+    header, _ = read_header(files[0])
+    floats = [_DTYPES[i["dtype"]] for i in header.values() if _DTYPES[i["dtype"]].is_floating_point]
+    return floats[0] if floats else torch.float32
+
+
+def save_tensors(tensors: dict, path: Path) -> None:
+    from safetensors.torch import save_file
+
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(path))
+
+
+def load_tensors(path: Path, names) -> dict:
+    header, start = read_header(path)
+    missing = [n for n in names if n not in header]
+    if missing:
+        raise CheckpointError(f"{path}: missing tensors {missing}")
+    with open(path, "rb") as f:
+        return {n: read_tensor(f, header[n], start) for n in names}
+
+
+def save_sharded(state: dict, path: Path, max_shard_bytes: int) -> None:
+    """model.safetensors, or model-0000i-of-0000n.safetensors + the index when over `max_shard_bytes`."""
+    seen, shards, size = set(), [[]], 0
+    for name, t in state.items():
+        nbytes = t.numel() * t.element_size()
+        if shards[-1] and size + nbytes > max_shard_bytes:
+            shards.append([])
+            size = 0
+        shards[-1].append(name)
+        size += nbytes
+    # safetensors refuses tensors that share memory (tied weights): those get their own copy.
+    def own(t):
+        key = (t.data_ptr(), t.shape)
+        fresh = key in seen
+        seen.add(key)
+        return t.clone() if fresh else t
+    if len(shards) == 1:
+        save_tensors({n: own(state[n]) for n in shards[0]}, path / "model.safetensors")
+        return
+    weight_map = {}
+    for i, names in enumerate(shards):
+        file = f"model-{i + 1:05d}-of-{len(shards):05d}.safetensors"
+        save_tensors({n: own(state[n]) for n in names}, path / file)
+        weight_map.update({n: file for n in names})
+    total = sum(t.numel() * t.element_size() for t in state.values())
+    write_json(path / INDEX_FILE, {"metadata": {"total_size": total}, "weight_map": weight_map})
+
+
+# ----------------------------------------------------------------------------------------------------
+# 2. Strict loading through a key table
+
+
+def _compile(table):
+    rules = []
+    for src, dst in table:
+        pattern = re.escape(src).replace(r"\{\}", r"(\d+)")
+        pattern = pattern[:-2] + "(.*)" if src.endswith("*") else pattern
+        rules.append((re.compile(pattern + "$"), dst))
+    return rules
+
+
+def map_key(rules, key: str):
+    """-> (our name or None when skipped on purpose, matched?)."""
+    for pattern, dst in rules:
+        m = pattern.match(key)
+        if m:
+            if dst is None:
+                return None, True
+            name = dst
+            for g in m.groups():
+                name = name.replace("{}", g, 1) if "{}" in name else name + g
+            return name, True
+    return None, False
+
+
+def load_into(build, files: list[Path], table, dtype, device) -> nn.Module:
+    """Build the model on the meta device and fill it tensor by tensor; `table` None = identity names."""
+    with torch.device("meta"):
+        model = build()
+    params = dict(model.named_parameters(remove_duplicate=False))
+    rules = None if table is None else _compile(table)
+    weight_map = read_weight_map(files[0].parent)
+    filled, seen = set(), set()
+    for file in files:
+        header, start = read_header(file)
+        with open(file, "rb") as f:
+            for key, info in header.items():
+                if weight_map is not None and weight_map.get(key) != file.name:
+                    raise CheckpointError(f"{file.name}: holds key '{key}', which {INDEX_FILE} puts in {weight_map.get(key)}")
+                seen.add(key)
+                name, matched = (key, key in params) if rules is None else map_key(rules, key)
+                if name is None and matched:
+                    continue  # skipped on purpose by the table
+                if name not in params:
+                    raise CheckpointError(f"{file.name}: unexpected key '{key}' (no such parameter in the model)")
+                want = tuple(params[name].shape)
+                if tuple(info["shape"]) != want:
+                    raise CheckpointError(f"{file.name}: key '{key}' has shape {tuple(info['shape'])}, the model expects {want}")
+                t = read_tensor(f, info, start)
+                t = t.to(device=device, dtype=dtype if t.is_floating_point() else t.dtype)
+                _assign(model, name, t)
+                filled.add(name)
+    if weight_map is not None and set(weight_map) - seen:
+        raise CheckpointError(f"{INDEX_FILE}: lists key '{sorted(set(weight_map) - seen)[0]}', which no shard holds")
+    _tie_shared(model, params, filled)
+    missing = [_source_key(table, n) for n in params if n not in filled]
+    if missing:
+        shown = ", ".join(f"'{k}'" for k in missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise CheckpointError(f"{files[0].parent}: missing key {shown}")
+    return model
+
+
+def _source_key(table, name: str) -> str:
+    """The checkpoint key that a table maps onto our parameter `name` (for error messages)."""
+    for src, dst in table or []:
+        if dst is None:
+            continue
+        m = re.fullmatch(re.escape(dst).replace(r"\{\}", r"(\d+)"), name)
+        if m:
+            for g in m.groups():
+                src = src.replace("{}", g, 1)
+            return src
+    return name
+
+
+def _assign(model: nn.Module, name: str, t: torch.Tensor) -> None:
+    module_name, _, leaf = name.rpartition(".")
+    module = model.get_submodule(module_name)
+    setattr(module, leaf, nn.Parameter(t, requires_grad=getattr(module, leaf).requires_grad))
+
+
+def _tie_shared(model, params, filled):
+    """Parameters that were one tensor at construction (tied embeddings) are one tensor again."""
+    groups = {}
+    for name, p in params.items():
+        groups.setdefault(id(p), []).append(name)
+    for names in groups.values():
+        source = next((n for n in names if n in filled), None)
+        for n in names:
+            if source and n != source:
+                module_name, _, leaf = n.rpartition(".")
+                setattr(model.get_submodule(module_name), leaf, model.get_parameter(source))
+                filled.add(n)
+
+
+# ----------------------------------------------------------------------------------------------------
+# 3. Atomic directories and hub ids
+
+
+def atomic_directory(path, write) -> Path:
+    """Run `write(tmp)` on a fresh temporary directory beside `path`, then move it into place. A crash
+    during `write` leaves any previous `path` untouched; the old copy is removed only after the swap."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        write(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if path.exists():
+        old = path.parent / f".{path.name}.old-{os.getpid()}"
+        shutil.rmtree(old, ignore_errors=True)
+        os.rename(path, old)
+    os.rename(tmp, path)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return path
+
+
+def resolve_path(path) -> Path:
+    """A local directory as is; `org/name` through huggingface_hub (an explicit download the user asked for)."""
+    p = Path(path)
+    if p.is_dir():
+        return p
+    if p.exists():
+        raise CheckpointError(f"{p}: expected a checkpoint directory, found a file")
+    if re.fullmatch(r"[\w.-]+/[\w.-]+", str(path)) and not str(path).startswith("."):
+        try:
+            from huggingface_hub import snapshot_download
+        except ImportError:
+            raise CheckpointError(f"{path}: no such directory; to download it from the hub, pip install huggingface_hub") from None
+        return Path(snapshot_download(str(path)))
+    raise CheckpointError(f"{path}: no such checkpoint directory")
+
+
+# ----------------------------------------------------------------------------------------------------
+# 4. OpenVLA HF directories (REFERENCE s.3)
+
+# timm ids used by OpenVLA -> the architecture facts that cannot be read off tensor shapes (timm's
+# `num_heads` stays 16 when only the width is changed). Widths, depth, patch size, registers and MLP size
+# are read from the checkpoint, so other sizes load too.
+TIMM_FAMILIES = {
+    "vit_large_patch14_reg4_dinov2.lvd142m": dict(heads=16, layer_scale=True, gelu="exact",
+                                                  mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225)),
+    "vit_so400m_patch14_siglip_224": dict(heads=16, layer_scale=False, gelu="exact",
+                                          mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5)),
+}
+TOWER_PREFIXES = ("vision_backbone.featurizer.", "vision_backbone.fused_featurizer.")
+VIT_BLOCK_KEYS = ["norm1.weight", "norm1.bias", "attn.qkv.weight", "attn.qkv.bias", "attn.proj.weight",
+                  "attn.proj.bias", "norm2.weight", "norm2.bias", "mlp.fc1.weight", "mlp.fc1.bias",
+                  "mlp.fc2.weight", "mlp.fc2.bias", "ls1.scale_factor", "ls2.scale_factor"]
+
+
+def _all_shapes(files) -> dict:
+    shapes = {}
+    for file in files:
+        header, _ = read_header(file)
+        shapes.update({k: tuple(v["shape"]) for k, v in header.items()})
+    return shapes
+
+
+def _tower_config(timm_id: str, prefix: str, shapes: dict, image_size: int, where):
+    import metavla
+
+    if timm_id not in TIMM_FAMILIES:
+        raise CheckpointError(f"{where}: timm_model_ids entry {timm_id!r} is unknown; known: {sorted(TIMM_FAMILIES)}")
+    fam = TIMM_FAMILIES[timm_id]
+    need = [f"{prefix}pos_embed", f"{prefix}patch_embed.proj.weight", f"{prefix}blocks.0.mlp.fc1.weight"]
+    for key in need:
+        if key not in shapes:
+            raise CheckpointError(f"{where}: missing key '{key}'")
+    _, n_patches, dim = shapes[f"{prefix}pos_embed"]
+    depth = 1 + max(int(m.group(1)) for k in shapes if (m := re.match(re.escape(prefix) + r"blocks\.(\d+)\.", k)))
+    return metavla.ViTConfig(
+        image_size=image_size, patch_size=shapes[f"{prefix}patch_embed.proj.weight"][-1], dim=dim, depth=depth,
+        heads=fam["heads"], mlp_dim=shapes[f"{prefix}blocks.0.mlp.fc1.weight"][0],
+        class_token=f"{prefix}cls_token" in shapes,
+        registers=shapes[f"{prefix}reg_token"][1] if f"{prefix}reg_token" in shapes else 0,
+        layer_scale=fam["layer_scale"], gelu=fam["gelu"], feature_layer=-2, mean=fam["mean"], std=fam["std"])
+
+
+def vit_key_table(src: str, dst: str, tower, layer_scale: str = "scale_factor") -> list:
+    """A timm ViT's keys under `src` -> our tower under `dst`. timm names LayerScale's parameter `gamma`;
+    OpenVLA's converter renamed it `scale_factor` (REFERENCE s.3), which is also our name."""
+    block = [k.replace("scale_factor", layer_scale) for k in VIT_BLOCK_KEYS]
+    table = [(f"{src}{k}", f"{dst}{k}") for k in ("cls_token", "reg_token", "pos_embed",
+                                                  "patch_embed.proj.weight", "patch_embed.proj.bias")]
+    table += [(f"{src}blocks.{n}.{k}", f"{dst}blocks.{n}.{k.replace(layer_scale, 'scale_factor')}")
+              for n in range(tower.n_blocks_used) for k in block]
+    # Features come from block `feature_layer` (OpenVLA: depth - 2, get_intermediate_layers): later blocks never run.
+    table += [(f"{src}blocks.{n}.*", None) for n in range(tower.n_blocks_used, tower.depth)]
+    table += [(f"{src}norm.*", None),  # final norm: OpenVLA reads the block output un-normed
+              (f"{src}attn_pool.*", None),  # SigLIP's pooling head: OpenVLA uses the patch tokens
+              (f"{src}fc_norm.*", None), (f"{src}head.*", None)]  # timm classifier parts, absent at num_classes=0
+    return table
+
+
+def openvla_key_table(config) -> list:
+    """OpenVLA checkpoint key -> our parameter name; None = in the file but unused by OpenVLA itself."""
+    import metavla
+
+    table = [("projector.fc{}.weight", "projector.fc{}.weight"), ("projector.fc{}.bias", "projector.fc{}.bias")]
+    for i, (prefix, tower) in enumerate(zip(TOWER_PREFIXES, config.towers)):
+        table += vit_key_table(prefix, f"towers.{i}.", tower)
+    return table + [(s, d and f"llm.{d}") for s, d in metavla.llama_key_table("language_model.")]
+
+
+def load_openvla(path: Path, cfg: dict, dtype, device, overrides):
+    """Build MetaVLA from an OpenVLA HF checkpoint directory (config.json, shards, tokenizer.model, ...)."""
+    import metavla
+
+    where = path / "config.json"
+    for key in ("timm_model_ids", "text_config"):
+        if key not in cfg:
+            raise CheckpointError(f"{where}: missing '{key}' (expected an OpenVLA or MetaVLA config.json)")
+    files = checkpoint_files(path)
+    shapes = _all_shapes(files)
+    image_size = (cfg.get("image_sizes") or [224])[0]
+    ids = cfg["timm_model_ids"] if cfg.get("use_fused_vision_backbone", True) else cfg["timm_model_ids"][:1]
+    towers = tuple(_tower_config(tid, prefix, shapes, image_size, where) for tid, prefix in zip(ids, TOWER_PREFIXES))
+    pre = path / "preprocessor_config.json"
+    if pre.exists():
+        # The HF processor normalises with `tvf_normalize_params`: the converter ran under bf16, so DINO's
+        # constants are bf16-rounded there (0.484375, ...), while `means` / `stds` keep the exact values.
+        p = read_json(pre)
+        norms = p.get("tvf_normalize_params") or [{"mean": m, "std": s} for m, s in zip(p["means"], p["stds"])]
+        towers = tuple(replace(t, mean=tuple(n["mean"]), std=tuple(n["std"])) for t, n in zip(towers, norms))
+    text = dict(cfg["text_config"])
+    embed = shapes.get("language_model.model.embed_tokens.weight")
+    if embed is None:
+        raise CheckpointError(f"{path}: missing key 'language_model.model.embed_tokens.weight'")
+    text["vocab_size"] = embed[0]  # the padded vocabulary (32064) is what the weights have
+    text.setdefault("hidden_size", embed[1])
+    llm = metavla.llama_config_from_hf(text, where)
+    pad = cfg.get("pad_token_id", text.get("pad_token_id", 32000))
+    config = metavla.MetaVLAConfig(
+        towers=towers, llm=llm, tokenizer="sentencepiece",
+        base_vocab=pad,  # OpenVLA's ActionTokenizer uses tokenizer.vocab_size = 32000, where <PAD> was appended
+        bos_id=text.get("bos_token_id", 1), eos_id=text.get("eos_token_id", 2), pad_id=pad,
+        n_bins=cfg.get("n_action_bins", 256), center_crop=True)  # run_libero_eval.py: center_crop=True
+    config = replace(config, **overrides)
+    tokenizer = metavla.SentencePieceTokenizer(path / "tokenizer.model") if (path / "tokenizer.model").exists() else None
+    if tokenizer is None:
+        raise CheckpointError(f"{path / 'tokenizer.model'}: missing (OpenVLA checkpoints ship the Llama-2 SentencePiece model)")
+    model = load_into(lambda: metavla.MetaVLA(config, tokenizer), files, openvla_key_table(config),
+                      dtype or stored_dtype(files), device)
+    # A fine-tuned run's dataset_statistics.json replaces config.json's norm_stats (run_libero_eval.py).
+    stats_file = path / "dataset_statistics.json"
+    model.dataset_statistics = read_json(stats_file) if stats_file.exists() else dict(cfg.get("norm_stats") or {})
+    return model

@@ -1,0 +1,935 @@
+"""MetaVLA model: an OpenVLA-style vision-language-action model written from scratch, with the hook for MAR.
+
+Read top to bottom:
+  1. configuration (`ViTConfig`, `LlamaConfig`, `MetaVLAConfig` with the `tiny()` / `openvla_7b()` presets)
+  2. tokenizers: text (byte-level for tiny models, SentencePiece for real weights) and OpenVLA's
+     `ActionTokenizer` (256 bins over [-1, 1] mapped onto the last 256 ids of the vocabulary)
+  3. the vision tower (`ViT`: DINOv2-with-registers, SigLIP and the tiny tower) and the fused projector
+  4. the Llama decoder (RMSNorm, rotate-half RoPE, SwiGLU, grouped-query attention, KV cache)
+  5. LoRA
+  6. `MetaVLA`: vision -> projector -> [BOS, patches, prompt, actions, EOS] -> Llama -> [h ; m] -> LM head,
+     with the loss and metrics of OpenVLA's fine-tuning script and batched `predict_action`
+  7. checkpoints: our directory format and transformers-Llama directories through explicit key
+     tables; `loading.py` holds the streaming safetensors reader and the OpenVLA HF layout
+
+What it leaves out: training (train.py), data and the image pipeline (data.py), MAR itself (anp.py),
+FlashAttention (we call `F.scaled_dot_product_attention`, which picks a fused kernel when it can).
+
+References: MetaVLA paper sec. 3.2.1 (MAR fused before the LM head); OpenVLA (Kim et al. 2024)
+`prismatic/vla/action_tokenizer.py`, `prismatic/extern/hf/modeling_prismatic.py`,
+`vla-scripts/finetune.py`; Llama-2 (Touvron et al. 2023) in transformers' `modeling_llama.py` layout;
+timm `vision_transformer.py`. Facts are collected in shared/REFERENCE.md (sections 1-4).
+
+Shape legend: B batch, T tokens, S cached key slots, C width, nh heads, nkv key/value heads, hs head
+size, P patches, A action dims, V vocabulary, dm MAR vector width.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import loading
+
+IGNORE_INDEX = -100  # label value that cross-entropy skips (PyTorch / HF convention)
+
+
+# ----------------------------------------------------------------------------------------------------
+# 1. Configuration
+
+
+@dataclass
+class ViTConfig:
+    """One vision tower. `feature_layer` is the block whose output we return (negative counts from the
+    end): OpenVLA takes the second-to-last block (-2), without the final norm (REFERENCE s.3)."""
+
+    image_size: int = 224
+    patch_size: int = 14
+    dim: int = 1024
+    depth: int = 24
+    heads: int = 16
+    mlp_dim: int = 4096
+    class_token: bool = True
+    registers: int = 0
+    layer_scale: bool = False  # DINOv2 multiplies each residual branch by a learned per-channel scale
+    gelu: str = "exact"  # "exact" (erf) or "tanh"
+    feature_layer: int = -2
+    ln_eps: float = 1e-6
+    mean: tuple = (0.485, 0.456, 0.406)  # per-channel normalisation applied by data.preprocess_images
+    std: tuple = (0.229, 0.224, 0.225)
+
+    def __post_init__(self):
+        if self.image_size % self.patch_size:
+            raise ValueError(f"ViTConfig: image_size {self.image_size} must be a multiple of patch_size {self.patch_size}")
+        if self.dim % self.heads:
+            raise ValueError(f"ViTConfig: dim {self.dim} must be divisible by heads {self.heads}")
+        if not -self.depth <= self.feature_layer < self.depth:
+            raise ValueError(f"ViTConfig: feature_layer {self.feature_layer} is outside a {self.depth}-block tower")
+        if self.gelu not in ("exact", "tanh"):
+            raise ValueError(f"ViTConfig: gelu must be 'exact' or 'tanh', got {self.gelu!r}")
+        self.mean, self.std = tuple(self.mean), tuple(self.std)
+
+    @property
+    def n_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def n_blocks_used(self) -> int:
+        """Blocks we build and run: everything after the feature layer would never be used."""
+        return self.feature_layer % self.depth + 1
+
+
+@dataclass
+class LlamaConfig:
+    vocab_size: int = 32064  # padded vocabulary (embedding rows)
+    hidden: int = 4096
+    layers: int = 32
+    heads: int = 32
+    kv_heads: int = 32  # < heads means grouped-query attention
+    intermediate: int = 11008
+    rope_theta: float = 10000.0
+    rms_eps: float = 1e-6
+    tie_embeddings: bool = False
+
+    def __post_init__(self):
+        if self.hidden % self.heads:
+            raise ValueError(f"LlamaConfig: hidden {self.hidden} must be divisible by heads {self.heads}")
+        if self.heads % self.kv_heads:
+            raise ValueError(f"LlamaConfig: heads {self.heads} must be a multiple of kv_heads {self.kv_heads}")
+
+
+@dataclass
+class MetaVLAConfig:
+    towers: tuple = (ViTConfig(),)
+    llm: LlamaConfig = field(default_factory=LlamaConfig)
+    tokenizer: str = "sentencepiece"  # "byte" (tiny models) or "sentencepiece" (tokenizer.model in the checkpoint)
+    base_vocab: int = 32000  # OpenVLA's ActionTokenizer counts bins down from here (Llama-2: 32000, not 32064)
+    bos_id: int = 1
+    eos_id: int = 2
+    pad_id: int = 32000
+    action_dim: int = 7
+    n_bins: int = 256
+    center_crop: bool = True  # evaluation takes the 0.9-area centre crop (models trained with crop augmentation)
+    # MAR (anp.MAR), fused before the LM head; the paper's default is the deterministic path only.
+    mar: bool = False
+    mar_stochastic: bool = False
+    mar_hidden: int = 2048  # paper appendix, "MAR Latent Dimension 2048"
+    mar_latent: int = 2048
+    mar_heads: int = 8
+    mar_y_width: int = 14  # context actions padded to the widest action in the bank (bimanual: 14)
+    # LoRA adapters on the backbone's linear layers (0 = none); stored so a LoRA checkpoint reloads as is.
+    lora_rank: int = 0
+    lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
+
+    def __post_init__(self):
+        self.towers = tuple(ViTConfig(**t) if isinstance(t, dict) else t for t in self.towers)
+        if isinstance(self.llm, dict):
+            self.llm = LlamaConfig(**self.llm)
+        if not self.towers:
+            raise ValueError("MetaVLAConfig: at least one vision tower is needed")
+        if len({(t.image_size, t.patch_size) for t in self.towers}) != 1:
+            raise ValueError("MetaVLAConfig: fused towers must share image_size and patch_size (their patches are concatenated)")
+        if self.tokenizer not in ("byte", "sentencepiece"):
+            raise ValueError(f"MetaVLAConfig: tokenizer must be 'byte' or 'sentencepiece', got {self.tokenizer!r}")
+        if self.base_vocab > self.llm.vocab_size:
+            raise ValueError(f"MetaVLAConfig: base_vocab {self.base_vocab} exceeds the embedding rows {self.llm.vocab_size}")
+        if self.n_bins >= self.base_vocab:
+            raise ValueError(f"MetaVLAConfig: {self.n_bins} action bins do not fit below base_vocab {self.base_vocab}")
+        if self.mar_y_width < self.action_dim:
+            raise ValueError(f"MetaVLAConfig: mar_y_width {self.mar_y_width} is smaller than action_dim {self.action_dim}")
+
+    @property
+    def image_size(self) -> int:
+        return self.towers[0].image_size
+
+    @property
+    def n_patches(self) -> int:
+        return self.towers[0].n_patches
+
+    @classmethod
+    def tiny(cls, **overrides) -> MetaVLAConfig:
+        """A CPU-sized model for the toy world: 64 px images, 16 patches, width 128, byte-level text (~1.2M parameters)."""
+        # 64 px toy images in 16 px patches: 16 patches keep a training step near 0.2 s on one CPU core.
+        tower = ViTConfig(image_size=64, patch_size=16, dim=128, depth=2, heads=4, mlp_dim=512,
+                          class_token=False, feature_layer=-1, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
+        # Byte tokenizer: 3 specials + 256 bytes + 256 action ids = 515 ids, padded to a multiple of 64.
+        llm = LlamaConfig(vocab_size=576, hidden=128, layers=3, heads=4, kv_heads=2, intermediate=256, rms_eps=1e-5)
+        base = dict(towers=(tower,), llm=llm, tokenizer="byte", base_vocab=ByteTokenizer.vocab_size,
+                    bos_id=ByteTokenizer.bos_id, eos_id=ByteTokenizer.eos_id, pad_id=ByteTokenizer.pad_id,
+                    center_crop=False, mar_hidden=64, mar_latent=32, mar_heads=4)
+        return cls(**{**base, **overrides})
+
+    @classmethod
+    def openvla_7b(cls, **overrides) -> MetaVLAConfig:
+        """openvla/openvla-7b ("prism-dinosiglip-224px+7b"), REFERENCE s.3."""
+        dino = ViTConfig(dim=1024, depth=24, heads=16, mlp_dim=4096, class_token=True, registers=4,
+                         layer_scale=True, mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225))
+        siglip = ViTConfig(dim=1152, depth=27, heads=16, mlp_dim=4304, class_token=False,
+                           mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
+        return cls(**{**dict(towers=(dino, siglip), llm=LlamaConfig()), **overrides})
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MetaVLAConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"config.json: unknown MetaVLAConfig fields {sorted(unknown)}")
+        return cls(**d)
+
+
+# ----------------------------------------------------------------------------------------------------
+# 2. Tokenizers
+
+
+class ByteTokenizer:
+    """UTF-8 bytes as ids 3..258 after three specials; ids 259..514 are the 256 action ids, which are the
+    *last* 256 ids of the vocabulary, exactly where OpenVLA puts them for Llama (base vocab - bin)."""
+
+    pad_id, bos_id, eos_id = 0, 1, 2
+    n_special = 3
+    vocab_size = n_special + 256 + 256
+    space_id = None  # no SentencePiece lone-space token: the prompt itself ends with a space byte
+
+    def encode(self, text: str) -> list[int]:
+        return [b + self.n_special for b in text.encode("utf-8")]
+
+    def decode(self, ids) -> str:
+        return bytes(i - self.n_special for i in ids if self.n_special <= i < self.n_special + 256).decode("utf-8", "replace")
+
+
+class SentencePieceTokenizer:
+    """The Llama-2 tokenizer (`tokenizer.model`). Token 29871 is its lone "▁" (space) piece."""
+
+    def __init__(self, path):
+        try:
+            import sentencepiece
+        except ImportError as e:
+            raise ImportError("reading tokenizer.model needs sentencepiece: pip install sentencepiece") from e
+        self.path = Path(path)
+        self.sp = sentencepiece.SentencePieceProcessor(model_file=str(path))
+        self.bos_id, self.eos_id = self.sp.bos_id(), self.sp.eos_id()
+        self.space_id = self.sp.piece_to_id("\u2581")  # 29871 in Llama-2
+
+    def encode(self, text: str) -> list[int]:
+        return self.sp.encode(text)
+
+    def decode(self, ids) -> str:
+        return self.sp.decode([int(i) for i in ids if i < self.sp.get_piece_size()])
+
+
+def prompt_ids(tokenizer, instruction: str) -> list[int]:
+    """[BOS] + "In: What action should the robot take to {instruction}?\\nOut: " as ids (REFERENCE s.2).
+
+    OpenVLA trains on the text "...\\nOut: " + action tokens; SentencePiece turns that trailing space into
+    the lone-space token 29871 in front of the action ids. At inference OpenVLA's prompt ends at "Out:"
+    and `predict_action` appends 29871 so that inference sees exactly the training prefix; we build the
+    ids the same way for both. The byte tokenizer simply keeps the space byte.
+    """
+    text = f"In: What action should the robot take to {instruction.lower()}?\nOut:"
+    if tokenizer.space_id is None:
+        return [tokenizer.bos_id] + tokenizer.encode(text + " ")
+    return [tokenizer.bos_id] + tokenizer.encode(text) + [tokenizer.space_id]
+
+
+class ActionTokenizer:
+    """OpenVLA's action discretisation (prismatic/vla/action_tokenizer.py), numpy in and out, any shape.
+
+    edges  = linspace(-1, 1, n_bins)                       (256 edges, 255 bins)
+    encode: d = digitize(clip(a, -1, 1), edges) in 1..256;  id = V - d
+    decode: centres[clip(V - id - 1, 0, n_bins - 2)]        (so ids V-256 and V-255 both give +0.996)
+    with V the *base* vocabulary (32000 for Llama-2).
+    """
+
+    def __init__(self, vocab_size: int, n_bins: int = 256):
+        self.vocab_size, self.n_bins = vocab_size, n_bins
+        self.edges = np.linspace(-1.0, 1.0, n_bins)
+        self.centres = (self.edges[:-1] + self.edges[1:]) / 2.0
+        # Ids strictly above this are action tokens (OpenVLA's `action_token_begin_idx`).
+        self.begin_id = vocab_size - (n_bins + 1)
+
+    def encode(self, actions) -> np.ndarray:
+        d = np.digitize(np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0), self.edges)
+        return (self.vocab_size - d).astype(np.int64)
+
+    def decode(self, token_ids) -> np.ndarray:
+        idx = np.clip(self.vocab_size - np.asarray(token_ids, dtype=np.int64) - 1, 0, self.n_bins - 2)
+        return self.centres[idx]
+
+    def decode_torch(self, token_ids: torch.Tensor) -> torch.Tensor:
+        """The same decode on tensors (used for the L1 metric inside `forward`)."""
+        centres = torch.as_tensor(self.centres, dtype=torch.float32, device=token_ids.device)
+        return centres[(self.vocab_size - token_ids - 1).clamp(0, self.n_bins - 2)]
+
+
+# ----------------------------------------------------------------------------------------------------
+# 3. Vision: ViT towers and the fused projector (module names mirror timm's so the key tables stay short)
+
+
+class LayerScale(nn.Module):
+    """DINOv2's per-channel residual scale. OpenVLA's converter renamed timm's `gamma` to `scale_factor`."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.scale_factor = nn.Parameter(torch.full((dim,), 1e-5))  # timm init_values for DINOv2
+
+    def forward(self, x):
+        return x * self.scale_factor
+
+
+class ViTAttention(nn.Module):
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim, bias=True)
+        self.proj = nn.Linear(dim, dim, bias=True)
+
+    def forward(self, x):  # (B, N, C)
+        B, N, C = x.shape
+        q, k, v = self.qkv(x).view(B, N, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)  # 3 x (B, nh, N, hs)
+        y = F.scaled_dot_product_attention(q, k, v)  # scale hs ** -0.5, as timm
+        return self.proj(y.transpose(1, 2).reshape(B, N, C))
+
+
+class ViTMLP(nn.Module):
+    def __init__(self, dim: int, hidden: int, gelu: str):
+        super().__init__()
+        self.fc1, self.fc2 = nn.Linear(dim, hidden), nn.Linear(hidden, dim)
+        self.approximate = "none" if gelu == "exact" else "tanh"
+
+    def forward(self, x):
+        return self.fc2(F.gelu(self.fc1(x), approximate=self.approximate))
+
+
+class ViTBlock(nn.Module):
+    def __init__(self, c: ViTConfig):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(c.dim, eps=c.ln_eps)
+        self.attn = ViTAttention(c.dim, c.heads)
+        self.ls1 = LayerScale(c.dim) if c.layer_scale else nn.Identity()
+        self.norm2 = nn.LayerNorm(c.dim, eps=c.ln_eps)
+        self.mlp = ViTMLP(c.dim, c.mlp_dim, c.gelu)
+        self.ls2 = LayerScale(c.dim) if c.layer_scale else nn.Identity()
+
+    def forward(self, x):
+        x = x + self.ls1(self.attn(self.norm1(x)))
+        return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+class PatchEmbed(nn.Module):
+    def __init__(self, c: ViTConfig):
+        super().__init__()
+        self.proj = nn.Conv2d(3, c.dim, kernel_size=c.patch_size, stride=c.patch_size)
+
+    def forward(self, x):  # (B, 3, H, W) -> (B, P, C)
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+class ViT(nn.Module):
+    """A timm-style ViT that returns the patch features of block `feature_layer`.
+
+    The position embedding is added to the patches only, then [class, registers] are prepended (timm's
+    `no_embed_class`, as DINOv2-reg4 and SigLIP use); the output drops those prefix tokens and applies
+    no final norm, as OpenVLA's `get_intermediate_layers(n={depth - 2})` does.
+    """
+
+    def __init__(self, c: ViTConfig):
+        super().__init__()
+        self.config = c
+        self.patch_embed = PatchEmbed(c)
+        self.pos_embed = nn.Parameter(torch.randn(1, c.n_patches, c.dim) * 0.02)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, c.dim)) if c.class_token else None
+        self.reg_token = nn.Parameter(torch.zeros(1, c.registers, c.dim)) if c.registers else None
+        self.n_prefix = int(c.class_token) + c.registers
+        self.blocks = nn.ModuleList(ViTBlock(c) for _ in range(c.n_blocks_used))
+
+    def forward(self, pixels):  # (B, 3, H, W) -> (B, P, C)
+        x = self.patch_embed(pixels) + self.pos_embed
+        prefix = [t.expand(x.shape[0], -1, -1) for t in (self.cls_token, self.reg_token) if t is not None]
+        x = torch.cat(prefix + [x], dim=1)  # (B, n_prefix + P, C)
+        for block in self.blocks:
+            x = block(x)
+        return x[:, self.n_prefix:]
+
+
+class Projector(nn.Module):
+    """OpenVLA's "fused-gelu-mlp": fc1 (Dv -> 4 Dv), GELU, fc2 (4 Dv -> C), GELU, fc3 (C -> C)."""
+
+    def __init__(self, vision_dim: int, llm_dim: int):
+        super().__init__()
+        self.fc1 = nn.Linear(vision_dim, 4 * vision_dim)
+        self.fc2 = nn.Linear(4 * vision_dim, llm_dim)
+        self.fc3 = nn.Linear(llm_dim, llm_dim)
+
+    def forward(self, x):
+        return self.fc3(F.gelu(self.fc2(F.gelu(self.fc1(x)))))
+
+
+# ----------------------------------------------------------------------------------------------------
+# 4. The Llama decoder (transformers' module names, so a checkpoint's keys map one to one)
+
+
+class RMSNorm(nn.Module):
+    """y = w * x / sqrt(mean(x^2) + eps), computed in fp32 and cast back (as transformers does)."""
+
+    def __init__(self, dim: int, eps: float):
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(dim))
+
+    def forward(self, x):
+        h = x.float()
+        h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)
+        return self.weight * h.to(x.dtype)
+
+
+def rope_cos_sin(position_ids, head_size: int, theta: float, dtype):
+    """Rotary embedding tables for the given positions (B, T) -> cos, sin (B, 1, T, hs).
+
+    HF's "rotate-half" layout: the head is split in two halves [x1, x2] that rotate together, i.e. the
+    frequency of channel i and channel i + hs/2 is theta^(-2i/hs). (Meta's original code interleaves
+    pairs instead; transformers' converter permutes q/k weights so that this layout is equivalent.)
+    """
+    inv_freq = 1.0 / theta ** (torch.arange(0, head_size, 2, device=position_ids.device).float() / head_size)
+    angles = position_ids.float()[..., None] * inv_freq  # (B, T, hs/2)
+    emb = torch.cat([angles, angles], dim=-1)[:, None]  # (B, 1, T, hs)
+    return emb.cos().to(dtype), emb.sin().to(dtype)
+
+
+def apply_rope(x, cos, sin):  # x (B, nh, T, hs)
+    x1, x2 = x.chunk(2, dim=-1)
+    return x * cos + torch.cat([-x2, x1], dim=-1) * sin
+
+
+class KVCache:
+    """Keys and values of every layer for the slots decoded so far, created on the first write (so on the
+    input's device and dtype) and grown by concatenation: we decode only a handful of action tokens."""
+
+    def __init__(self):
+        self.k, self.v = {}, {}
+        self.valid = None  # (B, S) bool: which slots hold real tokens (right padding is masked out)
+
+    @property
+    def length(self) -> int:
+        return 0 if self.valid is None else self.valid.shape[1]
+
+    def update(self, layer: int, k, v):  # (B, nkv, T, hs) each -> all slots so far
+        if layer in self.k:
+            k, v = torch.cat([self.k[layer], k], dim=2), torch.cat([self.v[layer], v], dim=2)
+        self.k[layer], self.v[layer] = k, v
+        return k, v
+
+
+class LlamaAttention(nn.Module):
+    def __init__(self, c: LlamaConfig, layer: int):
+        super().__init__()
+        self.c, self.layer = c, layer
+        hs = c.hidden // c.heads
+        self.q_proj = nn.Linear(c.hidden, c.heads * hs, bias=False)
+        self.k_proj = nn.Linear(c.hidden, c.kv_heads * hs, bias=False)
+        self.v_proj = nn.Linear(c.hidden, c.kv_heads * hs, bias=False)
+        self.o_proj = nn.Linear(c.heads * hs, c.hidden, bias=False)
+
+    def forward(self, x, cos, sin, mask, cache):  # x (B, T, C); mask (B, 1, T, S) bool, True = attend
+        B, T, C = x.shape
+        hs = C // self.c.heads
+        q = self.q_proj(x).view(B, T, self.c.heads, hs).transpose(1, 2)  # (B, nh, T, hs)
+        k = self.k_proj(x).view(B, T, self.c.kv_heads, hs).transpose(1, 2)  # (B, nkv, T, hs)
+        v = self.v_proj(x).view(B, T, self.c.kv_heads, hs).transpose(1, 2)
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        if cache is not None:
+            k, v = cache.update(self.layer, k, v)  # (B, nkv, S, hs)
+        # Grouped-query attention: each group of nh / nkv query heads shares one key/value head.
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=self.c.kv_heads != self.c.heads)
+        return self.o_proj(y.transpose(1, 2).reshape(B, T, C))
+
+
+class LlamaMLP(nn.Module):
+    """SwiGLU: down(silu(gate(x)) * up(x))."""
+
+    def __init__(self, c: LlamaConfig):
+        super().__init__()
+        self.gate_proj = nn.Linear(c.hidden, c.intermediate, bias=False)
+        self.up_proj = nn.Linear(c.hidden, c.intermediate, bias=False)
+        self.down_proj = nn.Linear(c.intermediate, c.hidden, bias=False)
+
+    def forward(self, x):
+        return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
+
+
+class LlamaLayer(nn.Module):
+    def __init__(self, c: LlamaConfig, layer: int):
+        super().__init__()
+        self.input_layernorm = RMSNorm(c.hidden, c.rms_eps)
+        self.self_attn = LlamaAttention(c, layer)
+        self.post_attention_layernorm = RMSNorm(c.hidden, c.rms_eps)
+        self.mlp = LlamaMLP(c)
+
+    def forward(self, x, cos, sin, mask, cache):
+        x = x + self.self_attn(self.input_layernorm(x), cos, sin, mask, cache)
+        return x + self.mlp(self.post_attention_layernorm(x))
+
+
+class Llama(nn.Module):
+    """Llama-2 decoder. `Llama(c)(input_ids)` returns logits (B, T, V); `hidden()` is the trunk MetaVLA uses."""
+
+    def __init__(self, c: LlamaConfig):
+        super().__init__()
+        self.config = c
+        self.embed_tokens = nn.Embedding(c.vocab_size, c.hidden)
+        self.layers = nn.ModuleList(LlamaLayer(c, i) for i in range(c.layers))
+        self.norm = RMSNorm(c.hidden, c.rms_eps)
+        self.lm_head = nn.Linear(c.hidden, c.vocab_size, bias=False)
+        if c.tie_embeddings:
+            self.lm_head.weight = self.embed_tokens.weight
+
+    def hidden(self, embeds, attention_mask=None, cache: KVCache | None = None):
+        """Final-norm hidden states (B, T, C) for input embeddings (B, T, C).
+
+        attention_mask (B, T): 1 for real tokens, 0 for padding (right padding). Positions count real
+        tokens only, so a padded sample sees exactly the positions it would see alone.
+        """
+        B, T, _ = embeds.shape
+        valid = torch.ones(B, T, dtype=torch.bool, device=embeds.device) if attention_mask is None else attention_mask.bool()
+        past = cache.valid if cache is not None and cache.valid is not None else valid[:, :0]
+        all_valid = torch.cat([past, valid], dim=1)  # (B, S)
+        position_ids = (all_valid.long().cumsum(1) - 1).clamp(min=0)[:, past.shape[1]:]  # (B, T)
+        S = all_valid.shape[1]
+        causal = torch.ones(T, S, dtype=torch.bool, device=embeds.device).tril(S - T)  # slot s <= query slot
+        mask = (causal[None] & all_valid[:, None, :])[:, None]  # (B, 1, T, S)
+        if cache is not None:
+            cache.valid = all_valid
+        cos, sin = rope_cos_sin(position_ids, self.config.hidden // self.config.heads, self.config.rope_theta, embeds.dtype)
+        x = embeds
+        for layer in self.layers:
+            x = layer(x, cos, sin, mask, cache)
+        return self.norm(x)
+
+    def forward(self, input_ids, attention_mask=None, cache=None):  # (B, T) -> (B, T, V)
+        return self.lm_head(self.hidden(self.embed_tokens(input_ids), attention_mask, cache))
+
+    @classmethod
+    def from_pretrained(cls, path, dtype=torch.float32, device="cpu") -> Llama:
+        """Load a transformers `LlamaForCausalLM` directory (config.json + safetensors, sharded or not)."""
+        path = Path(path)
+        hf = loading.read_json(path / "config.json")
+        config = llama_config_from_hf(hf, path / "config.json")
+        return loading.load_into(lambda: cls(config), loading.checkpoint_files(path), llama_key_table(""), dtype, device)
+
+
+def llama_config_from_hf(hf: dict, where) -> LlamaConfig:
+    """transformers' LlamaConfig fields -> ours. Missing fields fall back to transformers' defaults."""
+    for key in ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size", "vocab_size"):
+        if key not in hf:
+            raise loading.CheckpointError(f"{where}: missing '{key}' (expected a transformers Llama config)")
+    rope = hf.get("rope_parameters") or hf.get("rope_scaling") or {}
+    if rope.get("rope_type", "default") not in ("default", None):
+        raise loading.CheckpointError(f"{where}: rope scaling {rope.get('rope_type')!r} is not supported (plain RoPE only)")
+    unsupported = {"attention_bias": True, "mlp_bias": True}
+    for key, bad in unsupported.items():
+        if hf.get(key) == bad:
+            raise loading.CheckpointError(f"{where}: '{key}': {bad} is not supported (Llama-2 has no biases)")
+    if hf.get("hidden_act", "silu") != "silu":
+        raise loading.CheckpointError(f"{where}: 'hidden_act' {hf['hidden_act']!r}, expected 'silu' (SwiGLU)")
+    if hf.get("head_dim") not in (None, hf["hidden_size"] // hf["num_attention_heads"]):
+        raise loading.CheckpointError(f"{where}: 'head_dim' {hf['head_dim']} must equal hidden_size / num_attention_heads")
+    return LlamaConfig(
+        vocab_size=hf["vocab_size"], hidden=hf["hidden_size"], layers=hf["num_hidden_layers"],
+        heads=hf["num_attention_heads"], kv_heads=hf.get("num_key_value_heads") or hf["num_attention_heads"],
+        intermediate=hf["intermediate_size"], rope_theta=float(hf.get("rope_theta", rope.get("rope_theta", 10000.0))),
+        rms_eps=float(hf.get("rms_norm_eps", 1e-6)), tie_embeddings=bool(hf.get("tie_word_embeddings", False)))
+
+
+def llama_key_table(prefix: str) -> list[tuple[str, str | None]]:
+    """transformers Llama key (under `prefix`) -> our name (`None` = dropped on purpose); `{}` is a layer index."""
+    layer = [f"self_attn.{p}_proj.weight" for p in "qkvo"] + [f"mlp.{p}_proj.weight" for p in ("gate", "up", "down")] + \
+            ["input_layernorm.weight", "post_attention_layernorm.weight"]
+    table = [(f"{prefix}model.embed_tokens.weight", "embed_tokens.weight"),
+             (f"{prefix}model.norm.weight", "norm.weight"),
+             (f"{prefix}lm_head.weight", "lm_head.weight"),
+             (f"{prefix}model.layers.{{}}.self_attn.rotary_emb.inv_freq", None)]  # old checkpoints store RoPE tables
+    return table + [(f"{prefix}model.layers.{{}}.{k}", f"layers.{{}}.{k}") for k in layer]
+
+
+# ----------------------------------------------------------------------------------------------------
+# 5. LoRA (Hu et al. 2021): W x + (alpha / r) * B A x, with A ~ N(0, 1/r) and B = 0 (OpenVLA / peft "gaussian")
+
+
+class LoRALinear(nn.Module):
+    def __init__(self, base: nn.Linear, rank: int, alpha: float, dropout: float = 0.0):
+        super().__init__()
+        self.base = base
+        self.scale = alpha / rank
+        w = base.weight
+        self.lora_A = nn.Parameter(torch.randn(rank, base.in_features, device=w.device, dtype=w.dtype) / rank)
+        self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank, device=w.device, dtype=w.dtype))
+        self.dropout = nn.Dropout(dropout)
+
+    def forward(self, x):
+        return self.base(x) + (self.dropout(x) @ self.lora_A.T @ self.lora_B.T) * self.scale
+
+    def merged(self) -> nn.Linear:
+        self.base.weight.data += (self.lora_B @ self.lora_A) * self.scale
+        return self.base
+
+
+def apply_lora(module: nn.Module, rank: int, alpha: float | None = None, dropout: float = 0.0) -> nn.Module:
+    """Wrap every nn.Linear of `module` in LoRA (alpha defaults to OpenVLA's min(rank, 16)), in place.
+
+    OpenVLA's "all-linear" under peft 0.11.1 also wrapped lm_head and the patch-embedding convolutions;
+    we wrap linear layers only (the LM head stays trainable or frozen as the caller decides).
+    """
+    alpha = min(rank, 16) if alpha is None else alpha
+    for name, child in list(module.named_children()):
+        if isinstance(child, nn.Linear):
+            setattr(module, name, LoRALinear(child, rank, alpha, dropout))
+        elif not isinstance(child, LoRALinear):
+            apply_lora(child, rank, alpha, dropout)
+    return module
+
+
+def merge_lora(module: nn.Module) -> nn.Module:
+    """Fold every LoRA adapter into its base weight (W += scale * B A) and drop the adapter."""
+    for name, child in list(module.named_children()):
+        if isinstance(child, LoRALinear):
+            setattr(module, name, child.merged())
+        else:
+            merge_lora(child)
+    return module
+
+
+# ----------------------------------------------------------------------------------------------------
+# 6. MetaVLA
+
+
+@dataclass
+class VLAOutput:
+    logits: torch.Tensor  # (B, 1 + P + T - 1, V) over [BOS, patches, rest of the prompt (+ actions)]
+    loss: torch.Tensor | None = None  # ce (+ kl with the stochastic path)
+    ce: torch.Tensor | None = None  # "imitation loss": mean CE over action tokens + EOS
+    kl: torch.Tensor | None = None
+    action_accuracy: torch.Tensor | None = None
+    l1_loss: torch.Tensor | None = None  # L1 of decoded bin centres, normalised [-1, 1] space
+    x_T: torch.Tensor | None = None  # (B, C) hidden state at the position predicting the first action token
+
+
+class MetaVLA(nn.Module):
+    def __init__(self, config: MetaVLAConfig, tokenizer=None):
+        super().__init__()
+        self.config = config
+        self.towers = nn.ModuleList(ViT(t) for t in config.towers)
+        self.projector = Projector(sum(t.dim for t in config.towers), config.llm.hidden)
+        self.llm = Llama(config.llm)
+        self.action_tokenizer = ActionTokenizer(config.base_vocab, config.n_bins)
+        if tokenizer is None:
+            if config.tokenizer != "byte":
+                raise ValueError("MetaVLA: a SentencePiece model needs its tokenizer (MetaVLA.from_pretrained reads tokenizer.model)")
+            tokenizer = ByteTokenizer()
+        self.tokenizer = tokenizer
+        self.dataset_statistics: dict = {}
+        self.mar, self.mar_head = None, None
+        self.context = None  # (x_C, y_C, y_mask): the context memory's inputs, saved with the checkpoint
+        self._memory = None  # MAR's encoding of `context`, cached for inference
+        if config.mar:
+            self._build_mar()
+        if config.lora_rank:
+            self._wrap_lora(config.lora_rank, config.lora_alpha or None)
+
+    def _wrap_lora(self, rank, alpha, dropout=0.0):
+        # The backbone's linear layers; MAR and the LM heads stay as they are (they are trained in full).
+        for part in (self.towers, self.projector, self.llm.layers):
+            apply_lora(part, rank, alpha, dropout)
+
+    def enable_lora(self, rank: int, alpha: float | None = None, dropout: float = 0.0) -> MetaVLA:
+        """Freeze the backbone and add LoRA adapters; MAR and its LM-head columns stay trainable."""
+        for p in self.parameters():
+            p.requires_grad_(False)
+        self._wrap_lora(rank, alpha, dropout)
+        self.config = replace(self.config, lora_rank=rank, lora_alpha=alpha or 0.0)
+        for part in (self.mar, self.mar_head):
+            if part is not None:
+                part.requires_grad_(True)
+        return self
+
+    def merge_lora(self) -> MetaVLA:
+        """Fold the adapters into the base weights: a plain checkpoint (`--merge-lora`)."""
+        merge_lora(self)
+        self.config = replace(self.config, lora_rank=0, lora_alpha=0.0)
+        return self
+
+    def _build_mar(self):
+        import anp  # MAR lives in anp.py
+
+        c = self.config
+        self.mar = anp.MAR(c.llm.hidden, y_dim=c.mar_y_width, hidden=c.mar_hidden, latent_dim=c.mar_latent,
+                           n_heads=c.mar_heads, stochastic=c.mar_stochastic)
+        # The widened LM head [W | W_m] applied to [h ; m]: W_m starts at zero, so at step 0 MetaVLA
+        # computes exactly its backbone's logits (DESIGN.md, "One training step", 6).
+        self.mar_head = nn.Linear(self.mar.out_dim, c.llm.vocab_size, bias=False)
+        nn.init.zeros_(self.mar_head.weight)
+
+    def enable_mar(self, stochastic: bool = False, **sizes) -> MetaVLA:
+        """Add MAR and the widened LM head to a backbone (e.g. converted OpenVLA weights)."""
+        if self.mar is not None:
+            raise ValueError("enable_mar: this model already has MAR")
+        self.config = replace(self.config, mar=True, mar_stochastic=stochastic, **sizes)
+        self._build_mar()
+        w = self.llm.lm_head.weight
+        self.mar.to(device=w.device, dtype=w.dtype)
+        self.mar_head.to(device=w.device, dtype=w.dtype)
+        return self
+
+    # -- inputs ------------------------------------------------------------------------------------------
+
+    def preprocess(self, images, train=False, generator=None) -> torch.Tensor:
+        """uint8 images (B, H, W, 3), upright -> pixel_values (B, 3 * towers, S, S) on the model's device."""
+        import data
+
+        c = self.config
+        px = data.preprocess_images(images, c.image_size, [t.mean for t in c.towers], [t.std for t in c.towers],
+                                    train=train, center_crop=c.center_crop and not train, generator=generator)
+        w = self.llm.lm_head.weight
+        return px.to(device=w.device, dtype=w.dtype)
+
+    def tokenize(self, instructions, actions=None, action_mask=None):
+        """Prompts (+ normalised actions, + EOS) -> input_ids, attention_mask, labels (B, T), right-padded.
+
+        Labels cover exactly the action tokens and EOS (REFERENCE s.2); `action_mask` (B, A) marks the
+        real dimensions of zero-padded actions (a 7-DoF sample in a batch that also holds 14-DoF ones).
+        """
+        rows, label_rows = [], []
+        for i, instruction in enumerate(instructions):
+            ids = prompt_ids(self.tokenizer, instruction)
+            if actions is None:
+                rows.append(ids)
+                continue
+            a = np.asarray(actions[i])
+            if action_mask is not None:
+                a = a[np.asarray(action_mask[i], dtype=bool)]
+            tail = self.action_tokenizer.encode(a).tolist() + [self.config.eos_id]
+            rows.append(ids + tail)
+            label_rows.append([IGNORE_INDEX] * len(ids) + tail)
+        T = max(map(len, rows))
+        input_ids = torch.full((len(rows), T), self.config.pad_id, dtype=torch.long)
+        attention_mask = torch.zeros(len(rows), T, dtype=torch.long)
+        labels = torch.full((len(rows), T), IGNORE_INDEX, dtype=torch.long) if actions is not None else None
+        for i, ids in enumerate(rows):
+            input_ids[i, :len(ids)] = torch.tensor(ids)
+            attention_mask[i, :len(ids)] = 1
+            if labels is not None:
+                labels[i, :len(ids)] = torch.tensor(label_rows[i])
+        dev = self.llm.lm_head.weight.device
+        return input_ids.to(dev), attention_mask.to(dev), None if labels is None else labels.to(dev)
+
+    # -- the forward pass ---------------------------------------------------------------------------------
+
+    def embed(self, pixel_values, input_ids):
+        """[BOS, patches, rest of the prompt] embeddings (OpenVLA's layout): (B, 1 + P + T - 1, C)."""
+        per_tower = pixel_values.split(3, dim=1)  # 6 channels for the fused backbone, DINO first (REFERENCE s.3)
+        patches = torch.cat([tower(px) for tower, px in zip(self.towers, per_tower)], dim=-1)  # (B, P, sum Dv)
+        tok = self.llm.embed_tokens(input_ids)  # (B, T, C)
+        return torch.cat([tok[:, :1], self.projector(patches), tok[:, 1:]], dim=1)
+
+    def expand_mask(self, mask, fill):
+        """A per-token (B, T) tensor -> (B, 1 + P + T - 1) with `fill` at the patch positions."""
+        P = self.config.n_patches
+        return torch.cat([mask[:, :1], mask.new_full((mask.shape[0], P), fill), mask[:, 1:]], dim=1)
+
+    def mar_vector(self, x_T, y_T=None, y_T_mask=None):
+        """m = MAR(x_T; context memory) (B, dm) and the KL term (stochastic path, training only)."""
+        if self.context is None:
+            raise RuntimeError("MetaVLA: MAR needs a context memory; call set_context(x_C, y_C, y_mask) first")
+        if self.training or self._memory is None:
+            # Training re-encodes the (fixed, cached) context pairs at every step so that gradients reach
+            # MAR's context encoders; at inference the memory is encoded once and reused.
+            memory = self.mar.encode_context(*self.context)
+            self._memory = None if self.training else memory
+        else:
+            memory = self._memory
+        return self.mar(x_T, memory, y_T=y_T, y_T_mask=y_T_mask)
+
+    @torch.no_grad()
+    def query_features(self, images, instructions) -> torch.Tensor:
+        """x (B, C): the backbone's final hidden state at the last prompt token, i.e. the position that
+        predicts the first action token. Causal attention makes it independent of the action that
+        follows, so one definition serves the target query x_T and the context features x_C."""
+        input_ids, attention_mask, _ = self.tokenize(instructions)
+        mask = self.expand_mask(attention_mask, 1)
+        h = self.llm.hidden(self.embed(self.preprocess(images), input_ids), mask)
+        return h[torch.arange(len(h), device=h.device), mask.sum(1) - 1]
+
+    def set_context(self, x_C, y_C, y_mask):
+        """Install the context memory: x_C (Nc, C) backbone features, y_C (Nc, mar_y_width) normalised
+        actions zero-padded, y_mask (Nc, mar_y_width) bool. Computed without gradient (DESIGN.md, MAR)."""
+        w = self.llm.lm_head.weight
+        self.context = (x_C.detach().to(w.device, w.dtype), y_C.detach().to(w.device, w.dtype), y_mask.to(w.device).bool())
+        self._memory = None
+
+    def forward(self, pixel_values, input_ids, attention_mask=None, labels=None, mar_vector=None) -> VLAOutput:
+        """Logits over the multimodal sequence; with labels also the loss and OpenVLA's metrics.
+
+        `mar_vector` (B, dm) overrides MAR's output (the hook): logits = W h + W_m m at every position.
+        """
+        B, T = input_ids.shape
+        if attention_mask is None:
+            attention_mask = torch.ones_like(input_ids)
+        mask = self.expand_mask(attention_mask, 1)
+        h = self.llm.hidden(self.embed(pixel_values, input_ids), mask)  # (B, 1 + P + T - 1, C)
+        full_labels = None if labels is None else self.expand_mask(labels, IGNORE_INDEX)
+        # x_T: the hidden state at the position that predicts the first action token (DESIGN.md, step 5):
+        # one before the first label, or the last real token when there are no labels (inference).
+        if full_labels is not None:
+            query = (full_labels != IGNORE_INDEX).long().argmax(1) - 1
+        else:
+            query = mask.sum(1) - 1
+        x_T = h[torch.arange(B, device=h.device), query]  # (B, C)
+        logits = self.llm.lm_head(h)
+        kl = None
+        if mar_vector is None and self.mar is not None:
+            y_T, y_T_mask = (self.label_actions(full_labels) if full_labels is not None else (None, None))
+            mar_vector, kl = self.mar_vector(x_T, y_T, y_T_mask)
+        if mar_vector is not None:
+            logits = logits + self.mar_head(mar_vector)[:, None, :]  # W_m m is the same at every position
+        out = VLAOutput(logits=logits, kl=kl, x_T=x_T)
+        if full_labels is not None:
+            out.ce, out.action_accuracy, out.l1_loss = imitation_metrics(logits, full_labels, self.action_tokenizer)
+            out.loss = out.ce if kl is None else out.ce + kl
+        return out
+
+    def label_actions(self, full_labels):
+        """Normalised target actions y_T (B, mar_y_width) decoded from the labels (bin centres), + mask."""
+        B, W = full_labels.shape[0], self.config.mar_y_width
+        is_action = full_labels > self.action_tokenizer.begin_id
+        counts = is_action.sum(1)
+        y = torch.zeros(B, W, device=full_labels.device, dtype=self.llm.lm_head.weight.dtype)
+        y_mask = torch.arange(W, device=full_labels.device)[None] < counts[:, None]
+        y[y_mask] = self.action_tokenizer.decode_torch(full_labels[is_action]).to(y.dtype)
+        return y, y_mask
+
+    # -- acting -------------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def predict_action(self, images, instructions, unnorm_key=None) -> np.ndarray:
+        """Greedy actions for a batch of observations: images uint8 (B, H, W, 3) upright (or one (H, W, 3))
+        and instructions (a list, or one string). Returns un-normalised actions (B, A) (or (A,)) in the
+        dataset's convention (LIBERO: gripper 1 = open, 0 = close; the environment adapter maps it back).
+
+        Prefill [BOS, patches, prompt] once, run MAR once on x_T, then decode A tokens with the KV cache.
+        """
+        single = isinstance(instructions, str)
+        images = np.asarray(images)
+        if single:
+            images, instructions = images[None], [instructions]
+        if images.ndim != 4 or images.shape[-1] != 3 or len(images) != len(instructions):
+            raise ValueError(f"predict_action: expected images (B, H, W, 3) for {len(instructions)} instructions, got {images.shape}")
+        key = self.resolve_unnorm_key(unnorm_key)
+        stats = self.dataset_statistics[key]["action"]
+        A = len(stats["q01"])
+        was_training = self.training
+        self.eval()
+        input_ids, attention_mask, _ = self.tokenize(instructions)
+        mask = self.expand_mask(attention_mask, 1)
+        cache = KVCache()
+        h = self.llm.hidden(self.embed(self.preprocess(images), input_ids), mask, cache)  # (B, T', C)
+        last = mask.sum(1) - 1
+        x_T = h[torch.arange(len(h), device=h.device), last]  # (B, C)
+        bias = self.mar_head(self.mar_vector(x_T)[0]) if self.mar is not None else 0.0  # (B, V), once per action
+        logits = self.llm.lm_head(x_T) + bias
+        tokens = []
+        for step in range(A):
+            # Only the base vocabulary's last n_bins ids are actions; OpenVLA takes a plain argmax too.
+            next_id = logits.argmax(-1)  # (B,)
+            tokens.append(next_id)
+            if step + 1 < A:
+                h = self.llm.hidden(self.llm.embed_tokens(next_id[:, None]), torch.ones_like(next_id[:, None]), cache)
+                logits = self.llm.lm_head(h[:, -1]) + bias
+        self.train(was_training)
+        ids = torch.stack(tokens, dim=1).cpu().numpy()  # (B, A)
+        actions = unnormalize(self.action_tokenizer.decode(ids), stats)
+        return actions[0] if single else actions
+
+    def resolve_unnorm_key(self, unnorm_key=None) -> str:
+        """OpenVLA's rule: no key is fine when there is one dataset; a suite name also matches its
+        `<suite>_no_noops` statistics (run_libero_eval.py); anything else lists the available keys."""
+        keys = sorted(self.dataset_statistics)
+        if unnorm_key is None:
+            if len(keys) == 1:
+                return keys[0]
+            raise KeyError(f"unnorm_key: this checkpoint has statistics for {keys}; pass one of them" if keys else
+                           "unnorm_key: this checkpoint has no dataset statistics (dataset_statistics.json)")
+        for candidate in (unnorm_key, f"{unnorm_key}_no_noops"):
+            if candidate in self.dataset_statistics:
+                return candidate
+        raise KeyError(f"unnorm_key {unnorm_key!r} is not in the checkpoint's statistics; available: {keys}")
+
+    # -- checkpoints ---------------------------------------------------------------------------------------
+
+    def save_pretrained(self, path, max_shard_bytes: int = 5 * 1024**3, extra_files: dict | None = None):
+        """Write the checkpoint directory atomically (temporary directory, then rename)."""
+        def write(tmp: Path):
+            loading.write_json(tmp / "config.json", {"metavla": self.config.to_dict()})
+            loading.save_sharded({k: v for k, v in self.state_dict().items()}, tmp, max_shard_bytes)
+            loading.write_json(tmp / "dataset_statistics.json", self.dataset_statistics)
+            if self.context is not None:
+                x_C, y_C, y_mask = self.context
+                loading.save_tensors({"x_C": x_C, "y_C": y_C, "y_mask": y_mask}, tmp / "context_memory.safetensors")
+            if isinstance(self.tokenizer, SentencePieceTokenizer):
+                (tmp / "tokenizer.model").write_bytes(self.tokenizer.path.read_bytes())
+            for name, write_file in (extra_files or {}).items():
+                write_file(tmp / name)
+        loading.atomic_directory(path, write)
+
+    @classmethod
+    def from_pretrained(cls, path, dtype=None, device="cpu", **overrides) -> MetaVLA:
+        """Load our checkpoint directory, or an OpenVLA HF directory unchanged, or a hub id (downloaded
+        into the hub cache when huggingface_hub is installed and online). `overrides` change config
+        fields that do not touch stored weights (e.g. center_crop)."""
+        path = loading.resolve_path(path)
+        config_json = loading.read_json(path / "config.json")
+        if "metavla" in config_json:
+            return cls._from_metavla_dir(path, config_json["metavla"], dtype, device, overrides)
+        return loading.load_openvla(path, config_json, dtype, device, overrides)
+
+    @classmethod
+    def _from_metavla_dir(cls, path: Path, cfg: dict, dtype, device, overrides):
+        config = replace(MetaVLAConfig.from_dict(cfg), **overrides)
+        tokenizer = SentencePieceTokenizer(path / "tokenizer.model") if config.tokenizer == "sentencepiece" else None
+        files = loading.checkpoint_files(path)
+        stored = loading.stored_dtype(files)
+        model = loading.load_into(lambda: cls(config, tokenizer), files, None, dtype or stored, device)
+        model.dataset_statistics = loading.read_json(path / "dataset_statistics.json")
+        memory = path / "context_memory.safetensors"
+        if config.mar:
+            if not memory.exists():
+                raise loading.CheckpointError(f"{memory}: missing (a MetaVLA checkpoint with MAR stores its context memory)")
+            t = loading.load_tensors(memory, ("x_C", "y_C", "y_mask"))
+            model.set_context(t["x_C"], t["y_C"], t["y_mask"])
+        return model
+
+
+def imitation_metrics(logits, labels, action_tokenizer: ActionTokenizer):
+    """OpenVLA's `vla-scripts/finetune.py`: the CE over labelled tokens (actions + EOS), and accuracy and
+    L1 over action tokens only (ids above `begin_id`, EOS excluded), L1 between decoded bin centres.
+    logits (B, T, V) and labels (B, T) are aligned with the input: position t predicts token t + 1."""
+    logits, target = logits[:, :-1], labels[:, 1:]
+    ce = F.cross_entropy(logits.float().reshape(-1, logits.shape[-1]), target.reshape(-1), ignore_index=IGNORE_INDEX)
+    with torch.no_grad():
+        pred = logits.argmax(-1)
+        is_action = target > action_tokenizer.begin_id
+        accuracy = (pred[is_action] == target[is_action]).float().mean()
+        decode = action_tokenizer.decode_torch
+        l1 = (decode(pred[is_action]) - decode(target[is_action])).abs().mean()
+    return ce, accuracy, l1
+
+
+def unnormalize(actions, stats) -> np.ndarray:
+    """BOUNDS_Q99 inverse (REFERENCE s.1), via data.py where normalisation lives."""
+    import data
+
+    return data.unnormalize_actions(actions, stats)

@@ -1,0 +1,101 @@
+"""Tests for bench.py: the JSON it prints, the timing helper's direction, the target check, bad flags.
+
+Speed targets are *not* asserted here (they depend on the machine); the structure of what bench.py
+reports is. The cheap sections run once in a subprocess with --quick (about 15 s on 2 CPU cores).
+"""
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import bench  # noqa: E402
+
+CHEAP = ("speedup_vs_transformers", "kv_cache_speedup", "mar_overhead", "load_peak_rss_ratio")
+ROW_KEYS = {"name", "ours", "baseline", "unit", "ratio", "ratio_is", "target", "met", "hardware", "note"}
+
+
+@pytest.fixture(scope="module")
+def quick_run():
+    out = subprocess.run([sys.executable, str(ROOT / "bench.py"), "--quick", "--json", "--only", ",".join(CHEAP)],
+                         capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout, json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_quick_json_structure(quick_run):
+    stdout, result = quick_run
+    assert set(result) >= {"date", "quick", "wall_s", "threads", "hardware", "sections", "rows"}
+    assert result["quick"] is True and result["wall_s"] > 0
+    assert "cores" in result["hardware"]["cpu"] and "torch" in result["hardware"]["cpu"]
+    assert list(result["sections"]) == list(CHEAP)
+    for name, sec in result["sections"].items():
+        assert sec["status"] in ("ok", "skipped"), (name, sec)
+        if sec["status"] == "skipped":
+            assert sec["message"], name  # a skip always says why
+    measured = [r for r in result["rows"] if "skipped" not in r]
+    for section in ("speedup_vs_transformers", "kv_cache_speedup", "load_peak_rss_ratio"):
+        assert any(r["name"].startswith(section + "/") for r in measured), section
+    for r in measured:
+        assert set(r) == ROW_KEYS, r["name"]
+        assert r["hardware"] in result["hardware"].values(), r["name"]
+        assert isinstance(r["ours"], float) and math.isfinite(r["ours"]) and r["ours"] > 0, r
+        if r["baseline"] is not None:
+            assert math.isfinite(r["baseline"]) and r["baseline"] > 0, r
+        if r["ratio"] is not None:
+            assert math.isfinite(r["ratio"]) and r["ratio"] > 0 and r["ratio_is"], r
+        if r["target"] is not None:
+            assert isinstance(r["met"], bool), r  # a target is always judged, whatever the outcome
+        assert r["name"] in stdout  # every JSON row is also in the printed table
+    assert stdout.strip().splitlines()[-1].startswith("{")
+
+
+def test_paired_ratio_is_baseline_over_ours():
+    fast = lambda: time.sleep(0.002)  # noqa: E731
+    slow = lambda: time.sleep(0.006)  # noqa: E731
+    ours, baseline, ratio = bench.paired(fast, slow, rounds=3, warmup=0)
+    assert ours < baseline
+    assert 1.5 < ratio < 6  # ~3: the baseline takes three times as long
+
+
+def test_row_judges_targets_both_ways():
+    r = bench.row("x", 1.0, 2.0, "ms", 2.0, "b / o", "cpu", (">=", 1.0))
+    assert r["met"] is True and r["target"] == ">= 1"
+    assert bench.row("x", 1.0, 2.0, "ms", 1.05, "w / wo", "cpu", ("<=", 1.02))["met"] is False
+    assert bench.row("x", 1.0, None, "s", None, "", "cpu")["met"] is None
+
+
+def test_unknown_section_is_rejected():
+    out = subprocess.run([sys.executable, str(ROOT / "bench.py"), "--only", "kv_cache_speedup,nope"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 2
+    assert "nope" in out.stderr and "kv_cache_speedup" in out.stderr
+
+
+def test_gpu_section_skips_without_cuda():
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is available: the GPU section would run for real")
+    with pytest.raises(bench.Skip, match="CUDA"):
+        bench.gpu_7b(bench.QUICK, bench.hardware())
+
+
+def test_gpu_latency_rows_dry_run_on_cpu():
+    """The body of the GPU section (prefill, with/without MAR, batched, decode vs bandwidth) on the tiny
+    model and the CPU, so that the code a GPU run depends on has run at least once."""
+    import torch
+
+    model = bench.tiny_policy(mar=True)
+    rows = bench.latency_rows(model, torch.device("cpu"), bench.QUICK, "dry", "cpu")
+    assert [r["name"] for r in rows] == ["dry/prefill", "dry/predict_action B=1", f"dry/actions per s B={bench.GPU_BATCH}",
+                                         "dry/decode step vs bandwidth"]
+    for r in rows:
+        assert math.isfinite(r["ours"]) and r["ours"] > 0, r
+        assert r["ratio"] is None or (math.isfinite(r["ratio"]) and r["ratio"] > 0), r

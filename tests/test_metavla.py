@@ -1,0 +1,315 @@
+"""metavla.py against the reference implementations (transformers' Llama, timm's ViTs, OpenVLA's
+tokenizer arithmetic) on tiny random weights, plus the invariances and checkpoint round trips."""
+import json
+import re
+
+import numpy as np
+import pytest
+import torch
+
+import loading
+import metavla as mv
+
+
+# ---------------------------------------------------------------------------------------------------
+# Llama against transformers
+
+
+@pytest.fixture(scope="module")
+def hf_llama_dir(tmp_path_factory):
+    transformers = pytest.importorskip("transformers")
+    torch.manual_seed(0)
+    config = transformers.LlamaConfig(vocab_size=160, hidden_size=64, intermediate_size=96, num_hidden_layers=3,
+                                      num_attention_heads=4, num_key_value_heads=2, rms_norm_eps=1e-5,
+                                      rope_theta=500.0, tie_word_embeddings=False)
+    ref = transformers.LlamaForCausalLM(config).eval()
+    path = tmp_path_factory.mktemp("hf_llama")
+    ref.save_pretrained(path, max_shard_size="60KB")  # several shards + model.safetensors.index.json
+    return path, ref
+
+
+def test_llama_logits_match_transformers(hf_llama_dir):
+    path, ref = hf_llama_dir
+    assert (path / loading.INDEX_FILE).exists() and len(loading.checkpoint_files(path)) > 1
+    ours = mv.Llama.from_pretrained(path).eval()
+    assert ours.config.kv_heads == 2 and ours.config.heads == 4
+    ids = torch.randint(0, 160, (2, 19))
+    with torch.no_grad():
+        torch.testing.assert_close(ours(ids), ref(ids).logits, atol=1e-4, rtol=0)
+
+
+def test_llama_padding_sees_the_same_positions(hf_llama_dir):
+    """A right-padded row gives the logits it gives alone (positions count real tokens only)."""
+    ours = mv.Llama.from_pretrained(hf_llama_dir[0]).eval()
+    ids = torch.randint(3, 160, (2, 12))
+    mask = torch.ones_like(ids)
+    mask[1, 7:] = 0
+    with torch.no_grad():
+        both = ours(ids, attention_mask=mask)
+        alone = ours(ids[1:, :7])
+    torch.testing.assert_close(both[1, :7], alone[0], atol=1e-5, rtol=0)
+
+
+def test_kv_cache_greedy_equals_recomputation(hf_llama_dir):
+    ours = mv.Llama.from_pretrained(hf_llama_dir[0]).eval()
+    prompt = torch.randint(0, 160, (2, 9))
+    with torch.no_grad():
+        seq, full_logits = prompt, []
+        for _ in range(7):  # recompute the whole sequence every step
+            logits = ours(seq)[:, -1]
+            full_logits.append(logits)
+            seq = torch.cat([seq, logits.argmax(-1, keepdim=True)], dim=1)
+        cache = mv.KVCache()
+        logits, cached, cached_logits = ours(prompt, cache=cache)[:, -1], [], []
+        for _ in range(7):
+            cached_logits.append(logits)
+            nxt = logits.argmax(-1, keepdim=True)
+            cached.append(nxt)
+            logits = ours(nxt, cache=cache)[:, -1]
+    assert torch.equal(torch.cat(cached, 1), seq[:, 9:])
+    torch.testing.assert_close(torch.stack(cached_logits), torch.stack(full_logits), atol=1e-5, rtol=0)
+
+
+def test_llama_loader_names_bad_keys(hf_llama_dir, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    path, _ = hf_llama_dir
+    state = {}
+    for f in loading.checkpoint_files(path):
+        state.update(load_file(f))
+    (tmp_path / "config.json").write_text((path / "config.json").read_text())
+    cases = {
+        "unexpected key 'model.layers.1.mlp.up_proj.wieght'": lambda s: s.update({"model.layers.1.mlp.up_proj.wieght": s.pop("model.layers.1.mlp.up_proj.weight")}),
+        "missing key 'model.layers.2.self_attn.k_proj.weight'": lambda s: s.pop("model.layers.2.self_attn.k_proj.weight"),
+        "key 'model.norm.weight' has shape (65,)": lambda s: s.update({"model.norm.weight": torch.ones(65)}),
+    }
+    for name, corrupt in cases.items():
+        s = dict(state)
+        corrupt(s)
+        save_file(s, tmp_path / "model.safetensors")
+        with pytest.raises(loading.CheckpointError, match=re.escape(name)):
+            mv.Llama.from_pretrained(tmp_path)
+
+
+# ---------------------------------------------------------------------------------------------------
+# ViTs against timm
+
+
+def _timm_pair(kind):
+    pytest.importorskip("timm")
+    from timm.models.vision_transformer import VisionTransformer
+
+    torch.manual_seed(1)
+    if kind == "dinov2_reg4":  # vit_large_patch14_reg4_dinov2 in miniature
+        timm_kw = dict(img_size=28, patch_size=7, embed_dim=64, depth=4, num_heads=4, mlp_ratio=4, init_values=1e-5,
+                       reg_tokens=4, no_embed_class=True, num_classes=0)
+        ours = mv.ViTConfig(image_size=28, patch_size=7, dim=64, depth=4, heads=4, mlp_dim=256, class_token=True,
+                            registers=4, layer_scale=True)
+    else:  # vit_so400m_patch14_siglip_224 in miniature
+        timm_kw = dict(img_size=28, patch_size=7, embed_dim=72, depth=4, num_heads=4, mlp_ratio=3.7362,
+                       class_token=False, global_pool="map", num_classes=0)
+        ours = mv.ViTConfig(image_size=28, patch_size=7, dim=72, depth=4, heads=4, mlp_dim=int(72 * 3.7362),
+                            class_token=False)
+    ref = VisionTransformer(**timm_kw).eval()
+    with torch.no_grad():  # LayerScale at 1e-5 would hide errors in the residual branches
+        for name, p in ref.named_parameters():
+            if name.endswith("gamma") or "token" in name:
+                p.normal_()
+    return ref, ours
+
+
+@pytest.mark.parametrize("kind", ["dinov2_reg4", "siglip"])
+def test_vit_features_match_timm(kind, tmp_path):
+    ref, config = _timm_pair(kind)
+    loading.save_tensors(ref.state_dict(), tmp_path / "model.safetensors")
+    table = loading.vit_key_table("", "", config, layer_scale="gamma")
+    ours = loading.load_into(lambda: mv.ViT(config), [tmp_path / "model.safetensors"], table, torch.float32, "cpu").eval()
+    assert len(ours.blocks) == 3  # block 3 (the last) is skipped by name: features come from block 2
+    x = torch.randn(2, 3, 28, 28)
+    with torch.no_grad():
+        (want,) = ref.get_intermediate_layers(x, n={2})  # OpenVLA: n = {depth - 2}, no norm, no prefix tokens
+        torch.testing.assert_close(ours(x), want, atol=1e-5, rtol=0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# ActionTokenizer against OpenVLA's arithmetic (prismatic/vla/action_tokenizer.py, written out here)
+
+
+def openvla_encode(action, vocab=32000, n_bins=256):
+    bins = np.linspace(-1, 1, n_bins)
+    return vocab - np.digitize(np.clip(action, -1.0, 1.0), bins)
+
+
+def openvla_decode(ids, vocab=32000, n_bins=256):
+    bins = np.linspace(-1, 1, n_bins)
+    centers = (bins[:-1] + bins[1:]) / 2.0
+    return centers[np.clip(vocab - ids - 1, a_min=0, a_max=centers.shape[0] - 1)]
+
+
+def test_action_tokenizer_matches_openvla():
+    tok = mv.ActionTokenizer(32000)
+    rng = np.random.default_rng(0)
+    a = np.concatenate([rng.uniform(-1.3, 1.3, 100_000), np.linspace(-1, 1, 256), [-1.0, 1.0, -5.0, 5.0, 0.0]])
+    assert np.array_equal(tok.encode(a), openvla_encode(a))
+    ids = np.arange(32000 - 300, 32000)  # the top 300 ids, action ids and the text ids below them
+    assert np.array_equal(tok.decode(ids), openvla_decode(ids))
+    b = a[:100_000].reshape(4, -1, 5)
+    assert np.array_equal(tok.encode(b), openvla_encode(b))  # any leading shape
+
+
+def test_action_tokenizer_known_values():
+    tok = mv.ActionTokenizer(32000)
+    assert tok.encode(np.array([-1.0, 1.0])).tolist() == [31999, 31744]
+    np.testing.assert_allclose(tok.decode(np.array([31744, 31745, 31999, 31872])), [0.99608, 0.99608, -0.99608, 0.0], atol=1e-5)
+    assert len(np.unique(tok.decode(np.arange(31744, 32000)))) == 255
+    a = np.random.default_rng(1).uniform(-1, 1, 10_000)
+    assert np.abs(tok.decode(tok.encode(a)) - a).max() <= 2 / 255 + 1e-9  # within one bin width
+
+
+# ---------------------------------------------------------------------------------------------------
+# MetaVLA tiny
+
+
+@pytest.fixture()
+def tiny():
+    torch.manual_seed(0)
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny()).eval()
+    stats = {"q01": [-1.0] * 6 + [0.0], "q99": [1.0] * 6 + [1.0], "mask": [True] * 6 + [False]}
+    model.dataset_statistics = {"toy": {"action": {**stats, "mean": [0.0] * 7, "std": [1.0] * 7,
+                                                   "min": stats["q01"], "max": stats["q99"]}}}
+    return model
+
+
+def test_labels_cover_exactly_the_action_tokens_and_eos(tiny):
+    actions = np.array([[0.1, -0.2, 0.3, 0.0, 0.5, -1.0, 1.0], [0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.0]])
+    ids, mask, labels = tiny.tokenize(["put the bowl on the plate", "open the drawer"], actions)
+    for i in range(2):
+        n = int(mask[i].sum())
+        want = tiny.action_tokenizer.encode(actions[i]).tolist() + [tiny.config.eos_id]
+        assert labels[i, n - 8:n].tolist() == want and ids[i, n - 8:n].tolist() == want
+        assert (labels[i, :n - 8] == mv.IGNORE_INDEX).all() and (labels[i, n:] == mv.IGNORE_INDEX).all()
+    prompt = mv.prompt_ids(tiny.tokenizer, "Open the drawer")
+    assert tiny.tokenizer.decode(prompt) == "In: What action should the robot take to open the drawer?\nOut: "
+    out = tiny(torch.randn(2, 3, 64, 64), ids, mask, labels)
+    assert out.logits.shape == (2, 1 + tiny.config.n_patches + ids.shape[1] - 1, tiny.config.llm.vocab_size)
+    assert torch.isfinite(out.loss) and out.loss.item() > 0
+
+
+def test_metrics_on_a_hand_built_example():
+    tok = mv.ActionTokenizer(515)
+    V = 576
+    a_ids = [500, 400, 300]  # three action tokens, then EOS (2)
+    labels = torch.tensor([[mv.IGNORE_INDEX, mv.IGNORE_INDEX] + a_ids + [2]])
+    # Predictions at positions 1..4 (each predicts the next token): 500 right, 401 (one bin off), 300 right, EOS wrong.
+    pred = [7, 500, 401, 300, 9, 0]
+    logits = torch.full((1, 6, V), -10.0)
+    for t, p in enumerate(pred):
+        logits[0, t, p] = 10.0
+    ce, acc, l1 = mv.imitation_metrics(logits, labels, tok)
+    assert acc.item() == pytest.approx(2 / 3)  # EOS is not an action token
+    assert l1.item() == pytest.approx((2 / 255) / 3, abs=1e-6)
+    logp = torch.log_softmax(logits[0, 1:5], -1)
+    want = -(logp[0, 500] + logp[1, 400] + logp[2, 300] + logp[3, 2]) / 4
+    assert ce.item() == pytest.approx(want.item(), rel=1e-5)
+
+
+def test_mar_hook_is_zero_at_initialisation(tiny):
+    config = mv.MetaVLAConfig.tiny(mar=True)
+    torch.manual_seed(0)
+    model = mv.MetaVLA(config).eval()
+    ids, mask, labels = model.tokenize(["pick up the cube"] * 2, np.zeros((2, 7)))
+    px = torch.randn(2, 3, 64, 64)
+    base = model(px, ids, mask, labels, mar_vector=torch.zeros(2, model.mar.out_dim))
+    hooked = model(px, ids, mask, labels, mar_vector=torch.randn(2, model.mar.out_dim))
+    assert torch.equal(base.logits, hooked.logits)
+    with torch.no_grad():
+        model.mar_head.weight.normal_()
+    moved = model(px, ids, mask, labels, mar_vector=torch.randn(2, model.mar.out_dim))
+    assert not torch.allclose(base.logits, moved.logits)  # the hook does reach the logits
+
+
+def test_batched_predict_action_equals_single_calls(tiny):
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
+    instructions = ["put the red bowl on the plate", "stack the boxes", "push the blue plate to the left edge"]
+    batched = tiny.predict_action(images, instructions)
+    single = np.stack([tiny.predict_action(images[i], instructions[i]) for i in range(3)])
+    assert batched.shape == (3, 7)
+    np.testing.assert_allclose(batched, single, atol=1e-6)
+
+
+def test_predict_action_rejects_bad_images(tiny):
+    with pytest.raises(ValueError, match=r"\(B, H, W, 3\)"):
+        tiny.predict_action(np.zeros((2, 64, 64), np.uint8), ["a", "b"])
+
+
+def test_unnorm_key_resolution(tiny):
+    tiny.dataset_statistics = {"libero_spatial_no_noops": {}, "libero_goal": {}}
+    assert tiny.resolve_unnorm_key("libero_spatial") == "libero_spatial_no_noops"
+    assert tiny.resolve_unnorm_key("libero_goal") == "libero_goal"
+    with pytest.raises(KeyError, match="libero_goal"):
+        tiny.resolve_unnorm_key(None)
+    with pytest.raises(KeyError, match="available"):
+        tiny.resolve_unnorm_key("bridge_orig")
+
+
+# ---------------------------------------------------------------------------------------------------
+# LoRA
+
+
+def test_lora_starts_as_identity_and_merges_exactly():
+    torch.manual_seed(0)
+    model = mv.Llama(mv.MetaVLAConfig.tiny().llm).eval()
+    ids = torch.randint(0, 500, (2, 10))
+    with torch.no_grad():
+        base = model(ids)
+        mv.apply_lora(model, rank=4)
+        assert torch.equal(model(ids), base)  # B = 0 at initialisation
+        for name, p in model.named_parameters():
+            if "lora_B" in name:
+                p.normal_(std=0.05)
+        adapted = model(ids)
+        assert not torch.allclose(adapted, base)
+        mv.merge_lora(model)
+        assert not any("lora" in n for n, _ in model.named_parameters())
+        torch.testing.assert_close(model(ids), adapted, atol=1e-5, rtol=0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def test_save_load_round_trip_is_bitwise(tiny, tmp_path):
+    tiny.save_pretrained(tmp_path / "ckpt", max_shard_bytes=2_000_000)  # forces several shards
+    assert (tmp_path / "ckpt" / loading.INDEX_FILE).exists()
+    loaded = mv.MetaVLA.from_pretrained(tmp_path / "ckpt")
+    a, b = tiny.state_dict(), loaded.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert loaded.dataset_statistics == tiny.dataset_statistics and loaded.config == tiny.config
+    assert not list(tmp_path.glob(".ckpt.tmp-*"))  # the temporary directory was renamed into place
+
+
+def test_mar_checkpoint_keeps_its_context_memory(tmp_path):
+    torch.manual_seed(0)
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(mar=True)).eval()
+    model.set_context(torch.randn(12, 128), torch.randn(12, 14), torch.arange(14)[None].expand(12, 14) < 7)
+    model.save_pretrained(tmp_path / "ckpt")
+    loaded = mv.MetaVLA.from_pretrained(tmp_path / "ckpt")
+    assert all(torch.equal(x, y) for x, y in zip(model.context, loaded.context))
+
+
+def test_truncated_and_mismatched_checkpoints_name_the_problem(tiny, tmp_path):
+    tiny.save_pretrained(tmp_path / "ok")
+    weights = tmp_path / "ok" / "model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(loading.CheckpointError, match=r"model\.safetensors: truncated"):
+        mv.MetaVLA.from_pretrained(tmp_path / "ok")
+    weights.write_bytes(data)
+    cfg = json.loads((tmp_path / "ok" / "config.json").read_text())
+    cfg["metavla"]["llm"]["layers"] = 2  # a checkpoint from a different config
+    (tmp_path / "ok" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(loading.CheckpointError, match=r"unexpected key 'llm\.layers\.2\."):
+        mv.MetaVLA.from_pretrained(tmp_path / "ok")
+    with pytest.raises(loading.CheckpointError, match="no such checkpoint directory"):
+        mv.MetaVLA.from_pretrained(tmp_path / "nowhere")

@@ -1,0 +1,152 @@
+"""train.py: every recipe runs, resume is exact, LoRA touches only what it should, two Gloo processes
+train together, and bad input fails in one line."""
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import data
+import loading
+import metavla as mv
+import train
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST = ["--tiny", "--batch-size", "4", "--K", "2", "--b-C", "2", "--eval-trials", "0", "--log-every", "1",
+        "--context-fraction", "0.5"]  # 2 demos per task: one target, one context
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    root = tmp_path_factory.mktemp("toy")
+    data.make_toy_demos(root, n_per_task=2, progress=False)
+    return root
+
+
+def run(toy, out, *flags):
+    code = train.main(FAST + ["--data", str(toy), "--out", str(out), *flags])
+    assert code == 0
+    return out / "checkpoint"
+
+
+def weights(ckpt: Path) -> dict:
+    state = {}
+    for file in loading.checkpoint_files(ckpt):
+        header, start = loading.read_header(file)
+        with open(file, "rb") as f:
+            state.update({k: loading.read_tensor(f, i, start) for k, i in header.items()})
+    return state
+
+
+@pytest.mark.parametrize("recipe,aux", [("sft", "none"), ("sft", "1single+1bimanual"), ("metavla", "none"),
+                                        ("metavla", "5single+1bimanual"), ("metavla-stochastic", "3single")])
+def test_each_recipe_trains_and_acts(toy, tmp_path, recipe, aux):
+    ckpt = run(toy, tmp_path, "--recipe", recipe, "--aux", aux, "--max-steps", "3")
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3] and all(r["loss"] > 0 for r in rows)
+    assert ("kl" in rows[0]) == (recipe == "metavla-stochastic")
+    assert (tmp_path / "curves.png").stat().st_size > 0
+    model = mv.MetaVLA.from_pretrained(ckpt)
+    assert (model.mar is not None) == (recipe != "sft")
+    if model.mar is not None:  # the memory travels with the checkpoint: b_C from each context task
+        n_tasks = 4 + len(data.aux_tasks(aux))
+        assert model.context[0].shape == (2 * n_tasks, model.config.llm.hidden)
+    assert set(model.dataset_statistics) >= set(data.TOY_SUITES)
+    bench = data.toy_benchmark("toy_goal")
+    env = bench.make_env(0)
+    obs = env.set_init_state(bench.get_task_init_states(0)[0])
+    action = model.predict_action(obs["agentview_image"][::-1, ::-1], bench.get_task(0).language, unnorm_key="toy_goal")
+    assert action.shape == (7,)
+
+
+def test_each_ablation_targets_one_suite(toy, tmp_path):
+    run(toy, tmp_path, "--each", "toy_goal", "--max-steps", "1")
+    cfg = train.TrainConfig(each="toy_goal", batch_size=4, context_fraction=0.5, data=str(toy))
+    bank, _ = train.make_banks(cfg, *train.load_suites(cfg, True), 0, 1)
+    assert set(bank.next_batch().datasets) == {"toy_goal"}
+
+
+def test_resume_ends_with_the_weights_of_an_uninterrupted_run(toy, tmp_path):
+    flags = ["--recipe", "metavla", "--K", "3", "--seed", "3"]
+    straight = run(toy, tmp_path / "straight", *flags, "--max-steps", "8")
+    run(toy, tmp_path / "split", *flags, "--max-steps", "4")
+    assert train.main(["--resume", str(tmp_path / "split"), "--max-steps", "8"]) == 0
+    a, b = weights(straight), weights(tmp_path / "split" / "checkpoint")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    steps = [json.loads(line)["step"] for line in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, 9))
+
+
+def test_lora_trains_only_adapters_and_mar(toy, tmp_path):
+    ckpt = run(toy, tmp_path, "--recipe", "metavla", "--lora-rank", "4", "--max-steps", "2", "--lr", "1e-2")
+    cfg = train.TrainConfig(recipe="metavla", lora_rank=4, seed=7)
+    start = train.build_model(cfg, True, {}, "cpu").state_dict()
+    end = weights(ckpt)
+    assert start.keys() == end.keys()
+    changed = {k for k in start if not torch.equal(start[k], end[k])}
+    assert changed, "nothing trained"
+    allowed = ("lora_A", "lora_B", "mar.", "mar_head.")
+    assert all(any(a in k for a in allowed) for k in changed), sorted(changed)[:5]
+    assert any("lora_B" in k for k in changed) and any(k.startswith("mar.") for k in changed)
+    assert "mar_head.weight" in changed and "llm.lm_head.weight" not in changed
+    model = mv.MetaVLA.from_pretrained(ckpt)  # the LoRA checkpoint reloads as it is
+    assert model.config.lora_rank == 4
+    merged = run(toy, tmp_path / "merged", "--recipe", "metavla", "--lora-rank", "4", "--max-steps", "1", "--merge-lora")
+    assert mv.MetaVLA.from_pretrained(merged).config.lora_rank == 0
+    assert not any("lora" in k for k in weights(merged))
+
+
+def test_two_gloo_processes_train_together(toy, tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_addr=127.0.0.1",
+           f"--master_port={port}", str(ROOT / "train.py"), *FAST, "--data", str(toy), "--out", str(tmp_path),
+           "--max-steps", "2", "--device", "cpu"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "device cpu x 2" in done.stderr
+    assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 2  # rank 0 alone writes
+    assert mv.MetaVLA.from_pretrained(tmp_path / "checkpoint").context is not None
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--data", "/nonexistent/libero"], "--data /nonexistent/libero: no such directory"),
+    (["--recipe", "ppo"], "--recipe must be one of"),
+    (["--aux", "7single"], "aux setting '7single'"),
+    (["--max-steps", "many"], "argument --max-steps: invalid int value: 'many'"),
+    (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+    (["--each", "toy_kitchen"], "--each toy_kitchen: not a suite"),
+])
+def test_bad_input_fails_in_one_line(toy, tmp_path, flags, message):
+    flags = flags if "--data" in flags else ["--data", str(toy), *flags]
+    done = subprocess.run([sys.executable, "train.py", "--tiny", "--out", str(tmp_path), "--max-steps", "1", *flags],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], done.stderr
+
+
+def test_empty_suite_and_mismatched_resume(toy, tmp_path):
+    empty = tmp_path / "empty"
+    (empty / "libero_goal").mkdir(parents=True)
+    with pytest.raises(train.TrainError, match="no suite directories"):
+        train.train(["--tiny", "--data", str(empty)])
+    with pytest.raises(train.TrainError, match="no --data directory"):
+        train.train(["--recipe", "sft"])
+    run(toy, tmp_path / "a", "--max-steps", "1")
+    with pytest.raises(train.TrainError, match="trained with --recipe 'metavla', not 'sft'"):
+        train.train(["--resume", str(tmp_path / "a"), "--recipe", "sft"])
+
+
+def test_a_short_tiny_run_learns(toy, tmp_path):
+    """The laptop run in miniature: the imitation loss falls and action accuracy rises."""
+    run(toy, tmp_path, "--max-steps", "60", "--batch-size", "16", "--log-every", "10")
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["imitation_loss"] < rows[0]["imitation_loss"] - 1.0
+    assert rows[-1]["action_accuracy"] > rows[0]["action_accuracy"]

@@ -1,0 +1,473 @@
+"""Context-aware meta co-training (MetaVLA paper, sec. 3.2.2-3.2.3), and the SFT baselines of table 1.
+
+    python train.py --tiny                                # the laptop run: toy world, tiny MetaVLA, CPU
+    python train.py --tiny --recipe sft --aux 3single     # a baseline row of table 1, in miniature
+    torchrun --nproc_per_node=8 train.py --init DIR --data DIR --lora-rank 32 ...   # the paper's run
+
+One step (DESIGN.md, "One training step"):
+  1. every K steps the ContextBank draws b_C demonstrations from *each* context task; the current backbone
+     (no gradient) turns them into context pairs (x_C, y_C) and MAR's memory is rebuilt from them;
+  2. the TargetBank yields a batch from all target suites at once (one model for every suite);
+  3. images through the shared pipeline (train-time augmentation), prompts and actions into tokens;
+  4. MetaVLA.forward: loss = CE over action tokens + EOS (+ KL / |targets| with the stochastic path);
+  5. AdamW at a constant learning rate, no clipping (OpenVLA's finetune.py).
+
+Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
+the paper's default; auxiliary tasks enter the *context bank* only), `metavla-stochastic` (+ latent path).
+
+Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
+Checkpoints are the directory of DESIGN.md, written atomically; `--resume` restores optimiser, step, RNG
+and bank state, so a resumed CPU run ends with exactly the weights of an uninterrupted one.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+import data
+import loading
+import metavla as mv
+
+RECIPES = ("sft", "metavla", "metavla-stochastic")
+TOY_DATA_DIR = Path("toy_data")  # where `--tiny` caches the toy demos (python data.py --make-toy)
+
+
+@dataclass
+class TrainConfig:
+    """Every field is a command-line flag (`--max-steps`, `--b-C`, ...). Defaults are the paper's run."""
+
+    recipe: str = "metavla"
+    aux: str = "none"  # "none" | "1single+1bimanual" | "3single" | "5single+1bimanual"
+    each: str = ""  # one suite as the only target (the "EACH" ablation); "" = all suites
+    data: str = ""  # a directory of LIBERO-layout suites (one sub-directory of *_demo.hdf5 per suite)
+    aux_data: str = ""  # a directory of auxiliary tasks (LIBERO-layout HDF5 or LeRobot folders)
+    init: str = ""  # start from a checkpoint directory (ours, or OpenVLA's HF layout)
+    out: str = "runs/metavla"
+    max_steps: int = 75_000  # paper: 75K steps for every MetaVLA variant
+    batch_size: int = 16  # per device; paper: 16 x 8 GPUs = 128
+    lr: float = 5e-4  # OpenVLA finetune.py / paper table of hyperparameters, constant
+    weight_decay: float = 0.01  # torch's AdamW default, which OpenVLA keeps
+    lora_rank: int = 0  # 0 = train every weight; paper: 32
+    lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
+    lora_dropout: float = 0.0
+    K: int = 200  # context refresh period in steps (paper sec. 3.2.3)
+    b_C: int = 32  # samples drawn from each context task at every refresh (paper sec. 3.2.3)
+    context_fraction: float = 0.2  # share of each in-domain suite's demos held out as its context set
+    image_aug: bool = True  # random-resized crop + colour jitter (OpenVLA's LIBERO fine-tunes)
+    seed: int = 7
+    save_every: int = 0  # 0 = save only at the end
+    log_every: int = 10
+    eval_trials: int = 0  # > 0: after training, closed-loop evaluation with this many trials per task
+    merge_lora: bool = False  # write LoRA-merged weights in the final checkpoint
+
+    def __post_init__(self):
+        if self.recipe not in RECIPES:
+            raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
+        if self.K < 1 or self.b_C < 1 or self.batch_size < 1:
+            raise ValueError("--K, --b-C and --batch-size must be positive")
+        if not 0.0 < self.context_fraction < 1.0:
+            raise ValueError(f"--context-fraction must be in (0, 1), got {self.context_fraction}")
+        data.aux_tasks(self.aux)  # raises on an unknown --aux setting
+
+    @property
+    def uses_mar(self) -> bool:
+        return self.recipe != "sft"
+
+
+# Model fields that may be set from the command line (MAR sizes, image pipeline); the architecture
+# itself comes from `--tiny` or from the checkpoint given by `--init`.
+MODEL_FLAGS = ("mar_hidden", "mar_latent", "mar_heads", "center_crop")
+# Fields that may differ between a run and its `--resume` (everything else must match the checkpoint).
+RESUMABLE = {"max_steps", "save_every", "log_every", "eval_trials", "out", "merge_lora"}
+
+
+class TrainError(ValueError):
+    """A bad flag combination or missing input; train.py prints it as one line and exits non-zero."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# Command line: flags generated from the dataclass fields
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line naming the flag, no usage block
+        self.exit(2, f"train.py: error: {message} (see python train.py --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tiny", action="store_true", help="the laptop run: toy world, tiny model, CPU-sized defaults")
+    p.add_argument("--resume", default="", help="continue the run in this output directory")
+    p.add_argument("--device", default="", help="cpu | cuda | cuda:N (default: cuda when available)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    for f in fields(TrainConfig):
+        _add_flag(p, f.name, f.type, f.default)
+    model_fields = {f.name: f for f in fields(mv.MetaVLAConfig)}
+    for name in MODEL_FLAGS:
+        _add_flag(p, name, model_fields[name].type, None)
+    return p
+
+
+def _add_flag(p, name, type_name, default):
+    flag = "--" + name.replace("_", "-")
+    if type_name in ("bool", bool):
+        p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=f"(default {default})")
+    else:
+        kind = {"int": int, "float": float, "str": str}[type_name if isinstance(type_name, str) else type_name.__name__]
+        p.add_argument(flag, type=kind, default=None, help=f"(default {default})")
+
+
+TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, K=200, b_C=16,
+                     log_every=25, eval_trials=5)
+
+
+def parse_args(argv=None):
+    args = build_parser().parse_args(argv)
+    given = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name) is not None}
+    base = dict(TINY_DEFAULTS) if args.tiny else {}
+    try:
+        config = TrainConfig(**{**base, **given})
+    except ValueError as e:  # the checks of TrainConfig.__post_init__
+        raise TrainError(str(e)) from None
+    model_overrides = {n: getattr(args, n) for n in MODEL_FLAGS if getattr(args, n) is not None}
+    return args, config, model_overrides
+
+
+# ----------------------------------------------------------------------------------------------------
+# Data: suites, splits, banks
+
+
+def load_suites(cfg: TrainConfig, tiny: bool):
+    """-> (in-domain suites {name: dataset}, auxiliary tasks {name: dataset})."""
+    root = Path(cfg.data) if cfg.data else TOY_DATA_DIR
+    if not cfg.data:
+        if not tiny:
+            raise TrainError("no --data directory: pass --data DIR with LIBERO-layout suites (see README, "
+                             "'Reproduce the paper'), or use --tiny for the toy world")
+        if not (root / "toy_spatial").exists():
+            print(f"making the toy demos in {root}/ (once; python data.py --make-toy {root})", file=sys.stderr)
+            data.make_toy_demos(root)
+    if not root.is_dir():
+        raise TrainError(f"--data {root}: no such directory (expected one sub-directory of *_demo.hdf5 files per suite)")
+    suite_dirs = sorted(d for d in root.iterdir() if d.is_dir() and d.name != data.TOY_AUX and any(d.glob("*.hdf5")))
+    if not suite_dirs:
+        raise TrainError(f"--data {root}: no suite directories with *_demo.hdf5 files inside")
+    suites = {d.name: data.LiberoSuite(d) for d in suite_dirs}
+    if cfg.each and cfg.each not in suites:
+        raise TrainError(f"--each {cfg.each}: not a suite in {root} (have {', '.join(suites)})")
+    aux = {}
+    aux_root = Path(cfg.aux_data) if cfg.aux_data else root / data.TOY_AUX
+    for name in data.aux_tasks(cfg.aux):
+        file = aux_root / f"{name}_demo.hdf5"
+        if not file.exists():
+            raise TrainError(f"--aux {cfg.aux}: no demos for auxiliary task {name!r} ({file} is missing)")
+        aux[name] = data.LiberoSuite(file)
+    return suites, aux
+
+
+def make_banks(cfg: TrainConfig, suites: dict, aux: dict, rank: int, world: int):
+    """The paper's two banks (sec. 3.2.2). MetaVLA: each in-domain suite split into target and context
+    demos; the context bank holds the context splits plus the auxiliary tasks. SFT: whole suites as
+    targets, auxiliary tasks as extra targets, no context bank."""
+    chosen = {cfg.each: suites[cfg.each]} if cfg.each else suites
+    if not cfg.uses_mar:
+        targets = list(chosen.values()) + list(aux.values())
+        return data.TargetBank(targets, cfg.batch_size, cfg.seed, rank=rank, world_size=world), None
+    splits = {name: data.split_demos(ds, cfg.context_fraction, cfg.seed) for name, ds in suites.items()}
+    targets = [splits[name][0] for name in chosen]
+    contexts = {name: split[1] for name, split in splits.items()} | aux
+    return (data.TargetBank(targets, cfg.batch_size, cfg.seed, rank=rank, world_size=world),
+            data.ContextBank(contexts, cfg.b_C, cfg.K, cfg.seed))
+
+
+def statistics(suites: dict, aux: dict) -> dict:
+    """dataset_statistics.json: per dataset, in OpenVLA's layout, so each suite un-normalises with its own."""
+    return {ds.name: ds.statistics() for ds in list(suites.values()) + list(aux.values())}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Model
+
+
+def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device) -> mv.MetaVLA:
+    if cfg.init:
+        model = mv.MetaVLA.from_pretrained(cfg.init, dtype=torch.float32, device=device, **overrides)
+    elif tiny:
+        torch.manual_seed(cfg.seed)
+        model = mv.MetaVLA(mv.MetaVLAConfig.tiny(**overrides)).to(device)
+    else:
+        raise TrainError("no model: pass --init DIR (e.g. the openvla-7b checkpoint) or use --tiny")
+    if cfg.uses_mar and model.mar is None:
+        sizes = {k: overrides[k] for k in ("mar_hidden", "mar_latent", "mar_heads") if k in overrides}
+        model.enable_mar(stochastic=cfg.recipe == "metavla-stochastic", **sizes)
+    if not cfg.uses_mar and model.mar is not None:
+        raise TrainError(f"--recipe sft: the --init checkpoint {cfg.init} already has MAR")
+    if cfg.uses_mar and model.config.mar_stochastic != (cfg.recipe == "metavla-stochastic"):
+        raise TrainError(f"--recipe {cfg.recipe}: the --init checkpoint's MAR has stochastic={model.config.mar_stochastic}")
+    if cfg.lora_rank:
+        # LoRA on the backbone's linear layers; the backbone itself is frozen. MAR and the new LM-head
+        # columns W_m are new weights and are trained in full.
+        torch.manual_seed(cfg.seed)  # the adapters' A matrices: the same on every rank and on resume
+        model.enable_lora(cfg.lora_rank, cfg.lora_alpha or None, cfg.lora_dropout)
+    return model
+
+
+@torch.no_grad()
+def refresh_context(model: mv.MetaVLA, bank, chunk: int = 64) -> dict:
+    """Encode the bank's next draw with the current backbone: x_C (Nc, C) and y_C (Nc, 14) + mask.
+    Returns the bank's state from before the draw, so that the same draw can be encoded again."""
+    before = bank.state_dict()
+    batch = bank.draw()
+    was_training = model.training
+    model.eval()
+    x_C = torch.cat([model.query_features(batch.images[i:i + chunk], batch.instructions[i:i + chunk])
+                     for i in range(0, len(batch.instructions), chunk)])
+    model.train(was_training)
+    W = model.config.mar_y_width
+    y_C = torch.zeros(len(x_C), W)
+    y_mask = torch.zeros(len(x_C), W, dtype=torch.bool)
+    A = batch.actions.shape[1]
+    y_C[:, :A] = torch.as_tensor(batch.actions[:, :W], dtype=torch.float32)
+    y_mask[:, :A] = torch.as_tensor(batch.action_mask[:, :W])
+    model.set_context(x_C, y_C, y_mask)
+    return before
+
+
+# ----------------------------------------------------------------------------------------------------
+# Checkpoints and resume
+
+
+def rng_state(generator: torch.Generator) -> dict:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+            "augment": generator.get_state()}
+
+
+def set_rng_state(state: dict, generator: torch.Generator):
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    generator.set_state(state["augment"])
+
+
+def save_checkpoint(model, cfg, run: dict, step, optimizer, target_bank, context_bank, generator, merge=False):
+    """OUT/checkpoint: the model directory plus train_state.pt, replaced atomically. `run` holds what
+    rebuilds the same model on resume (--tiny, the model flags), the context bank's state before its last
+    draw, and the context pairs training was using (the final checkpoint's own memory is re-encoded)."""
+    state = {"step": step, "train_config": dataclasses.asdict(cfg), **run, "optimizer": optimizer.state_dict(),
+             "rng": rng_state(generator), "target_bank": target_bank.state_dict(),
+             "context_bank": context_bank.state_dict() if context_bank else None}
+    to_save = model
+    if merge:  # the published weights: adapters folded in, a plain MetaVLA checkpoint
+        import copy
+        to_save = copy.deepcopy(model).merge_lora()
+    path = Path(cfg.out) / "checkpoint"
+    to_save.save_pretrained(path, extra_files={"train_state.pt": lambda p: torch.save(state, p)})
+    return path
+
+
+def load_train_state(out: Path) -> dict:
+    path = out / "checkpoint" / "train_state.pt"
+    if not path.exists():
+        raise TrainError(f"--resume {out}: no {path} (a run saves it with --save-every N and at its end)")
+    return torch.load(path, weights_only=False)
+
+
+def load_weights(model: mv.MetaVLA, ckpt: Path):
+    """Resume: the rebuilt model (same recipe, same LoRA adapters) takes the saved tensors, strictly."""
+    files = loading.checkpoint_files(ckpt)
+    state = {}
+    for file in files:
+        header, start = loading.read_header(file)
+        with open(file, "rb") as f:
+            state.update({k: loading.read_tensor(f, info, start) for k, info in header.items()})
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise TrainError(f"--resume {ckpt}: weights do not match the run's model (missing {missing[:3]}, unexpected {unexpected[:3]})")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Metrics and the convergence plot (the paper's appendix figure: accuracy, imitation loss, L1 loss)
+
+
+def plot_curves(metrics_path: Path, png: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    if not rows:
+        return
+    steps = [r["step"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+    for ax, key, title in zip(axes, ("action_accuracy", "imitation_loss", "l1_loss"),
+                              ("Action accuracy", "Imitation loss (CE)", "L1 loss (normalised)")):
+        ax.plot(steps, [r[key] for r in rows], lw=1.2)
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The loop
+
+
+def train(argv=None) -> dict:
+    args, cfg, overrides = parse_args(argv)
+    tiny, resume = args.tiny, None
+    if args.resume:
+        resume = load_train_state(Path(args.resume))
+        stored = TrainConfig(**resume["train_config"])
+        for f in fields(TrainConfig):
+            given = getattr(args, f.name)
+            if f.name not in RESUMABLE and given is not None and given != getattr(stored, f.name):
+                raise TrainError(f"--resume {args.resume}: the checkpoint was trained with --{f.name.replace('_', '-')} "
+                                 f"{getattr(stored, f.name)!r}, not {given!r}; start a new --out instead")
+        changes = {n: getattr(args, n) for n in RESUMABLE if getattr(args, n) is not None}
+        cfg = dataclasses.replace(stored, **{**changes, "out": args.resume})
+        tiny, overrides = resume["tiny"], resume["model_overrides"]
+    run = {"tiny": tiny, "model_overrides": overrides}
+
+    rank, world, local = (int(os.environ.get(k, d)) for k, d in (("RANK", 0), ("WORLD_SIZE", 1), ("LOCAL_RANK", 0)))
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and world > 1:
+        device = torch.device("cuda", local)
+        torch.cuda.set_device(device)
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    torch.manual_seed(cfg.seed + rank)
+    random.seed(cfg.seed + rank)
+    np.random.seed(cfg.seed + rank)
+
+    suites, aux = load_suites(cfg, tiny)
+    target_bank, context_bank = make_banks(cfg, suites, aux, rank, world)
+    model = build_model(cfg, tiny, overrides, device)  # same seed, so every rank starts from the same weights
+    model.dataset_statistics = statistics(suites, aux)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
+    start, last_draw = 0, None
+    if resume:
+        load_weights(model, Path(args.resume) / "checkpoint")
+        optimizer.load_state_dict(resume["optimizer"])
+        target_bank.load_state_dict(resume["target_bank"])
+        if context_bank:
+            context_bank.load_state_dict(resume["context_bank"])
+        set_rng_state(resume["rng"], generator)
+        start, last_draw = resume["step"], resume["last_draw"]
+        if resume["training_context"] is not None:
+            model.set_context(*resume["training_context"])
+    model.train()
+    net = model
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    out = Path(cfg.out)
+    is_main = rank == 0
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+        n_trainable = sum(p.numel() for p in trainable)
+        print(f"recipe {cfg.recipe} | aux {cfg.aux} | targets {', '.join([cfg.each] if cfg.each else suites)} | "
+              f"{n_trainable / 1e6:.2f}M trainable of {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M | "
+              f"device {device} x {world}", file=sys.stderr)
+    metrics_file = open(out / "metrics.jsonl", "a" if resume else "w") if is_main else None
+
+    from tqdm import tqdm
+
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
+    bar = tqdm(range(start, cfg.max_steps), initial=start, total=cfg.max_steps, disable=not is_main, dynamic_ncols=True)
+    t0, window = time.time(), []
+    for step in bar:
+        if context_bank is not None and context_bank.due(step):
+            last_draw = refresh_context(model, context_bank)  # every K steps: new context pairs, new memory
+        batch = target_bank.next_batch()
+        px = model.preprocess(batch.images, train=cfg.image_aug, generator=generator)
+        ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask)
+        with autocast:
+            result = net(px, ids, mask, labels)
+        result.loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        row = {"loss": result.loss.item(), "imitation_loss": result.ce.item(),
+               "action_accuracy": result.action_accuracy.item(), "l1_loss": result.l1_loss.item()}
+        if result.kl is not None:
+            row["kl"] = result.kl.item()
+        window.append(row)
+        if is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.max_steps):
+            mean = {k: float(np.mean([r[k] for r in window])) for k in window[0]}
+            metrics_file.write(json.dumps({"step": step + 1, **mean, "seconds": round(time.time() - t0, 2)}) + "\n")
+            metrics_file.flush()
+            bar.set_postfix(loss=f"{mean['loss']:.3f}", acc=f"{mean['action_accuracy']:.3f}", l1=f"{mean['l1_loss']:.3f}")
+            window = []
+        if cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.max_steps and is_main:
+            save_checkpoint(model, cfg, {**run, "last_draw": last_draw, "training_context": model.context},
+                            step + 1, optimizer, target_bank, context_bank, generator)
+    bar.close()
+    seconds = time.time() - t0
+    training_context = model.context
+    if context_bank is not None and last_draw is not None:
+        # The memory a policy acts with: the last draw, re-encoded by the final weights (DESIGN.md, MAR).
+        after = context_bank.state_dict()
+        context_bank.load_state_dict(last_draw)
+        refresh_context(model, context_bank)
+        context_bank.load_state_dict(after)
+    summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux}
+    if is_main:
+        metrics_file.close()
+        ckpt = save_checkpoint(model, cfg, {**run, "last_draw": last_draw, "training_context": training_context},
+                               cfg.max_steps, optimizer, target_bank, context_bank, generator, merge=cfg.merge_lora)
+        plot_curves(out / "metrics.jsonl", out / "curves.png")
+        last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+        summary.update(checkpoint=str(ckpt), **{k: round(last[k], 4) for k in ("imitation_loss", "action_accuracy", "l1_loss")})
+        print(f"trained {cfg.max_steps - start} steps in {seconds:.0f} s: accuracy {last['action_accuracy']:.3f}, "
+              f"imitation loss {last['imitation_loss']:.3f}, L1 {last['l1_loss']:.4f}\n"
+              f"checkpoint {ckpt}\ncurves {out / 'curves.png'}", file=sys.stderr)
+        if cfg.eval_trials:
+            summary.update(closed_loop(ckpt, sorted(suites), cfg, device, out))
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return summary
+
+
+def closed_loop(ckpt: Path, suites: list, cfg: TrainConfig, device, out: Path) -> dict:
+    """After training: success rates through evaluate.py's rollout loop (toy suites only: LIBERO
+    evaluation is its own, much longer, command)."""
+    import evaluate
+
+    toy = [s for s in suites if s.startswith("toy_")]
+    if not toy:
+        return {}
+    result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", ",".join(toy), "--trials", str(cfg.eval_trials),
+                                "--results", str(out / "eval_results.jsonl"), "--device", str(device)])
+    return {"success_rate": result["success_rate"],
+            "per_suite": {k: v["success_rate"] for k, v in result["per_suite"].items()}}
+
+
+def main(argv=None) -> int:
+    try:
+        summary = train(argv)
+    except (TrainError, data.DataError, loading.CheckpointError) as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
+    if "--json" in (argv if argv is not None else sys.argv[1:]):
+        print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
