@@ -204,7 +204,7 @@ def preprocess_images(images, size: int, means: list, stds: list, *, train: bool
     arr = _uint8_images(images)
     if len(means) != len(stds) or not means:
         raise DataError(f"preprocess_images: {len(means)} means and {len(stds)} stds, expected one pair per tower")
-    x = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float() / 255  # (B, 3, H, W)
+    x = torch.from_numpy(np.array(arr)).permute(0, 3, 1, 2).float() / 255  # (B, 3, H, W); a contiguous, writable copy
     B, _, H, W = x.shape
     if train or center_crop:
         ch, cw = round(H * math.sqrt(CROP_AREA)), round(W * math.sqrt(CROP_AREA))  # side * sqrt(0.9), square

@@ -17,6 +17,7 @@ purpose" and the table says why next to it.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -182,9 +183,24 @@ def map_key(rules, key: str):
     return None, False
 
 
+@contextlib.contextmanager
+def skip_init():
+    """Construction without random initialisation: every tensor is about to be overwritten, and on the
+    meta device torch.nn.init's decompositions would import torch._dynamo (about 180 MB, 1.7 s)."""
+    names = [n for n in dir(nn.init) if n.endswith("_") and not n.startswith("_")]
+    saved = {n: getattr(nn.init, n) for n in names}
+    for n in names:
+        setattr(nn.init, n, lambda tensor, *args, **kwargs: tensor)
+    try:
+        yield
+    finally:
+        for n, f in saved.items():
+            setattr(nn.init, n, f)
+
+
 def load_into(build, files: list[Path], table, dtype, device) -> nn.Module:
     """Build the model on the meta device and fill it tensor by tensor; `table` None = identity names."""
-    with torch.device("meta"):
+    with torch.device("meta"), skip_init():
         model = build()
     params = dict(model.named_parameters(remove_duplicate=False))
     rules = None if table is None else _compile(table)

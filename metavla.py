@@ -157,7 +157,8 @@ class MetaVLAConfig:
         tower = ViTConfig(image_size=64, patch_size=16, dim=128, depth=2, heads=4, mlp_dim=512,
                           class_token=False, feature_layer=-1, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
         # Byte tokenizer: 3 specials + 256 bytes + 256 action ids = 515 ids, padded to a multiple of 64.
-        llm = LlamaConfig(vocab_size=576, hidden=128, layers=3, heads=4, kv_heads=2, intermediate=256, rms_eps=1e-5)
+        # 8 heads of 16: in short CPU runs more, narrower heads learned to read the patches sooner than 4 of 32.
+        llm = LlamaConfig(vocab_size=576, hidden=128, layers=3, heads=8, kv_heads=4, intermediate=256, rms_eps=1e-5)
         base = dict(towers=(tower,), llm=llm, tokenizer="byte", base_vocab=ByteTokenizer.vocab_size,
                     bos_id=ByteTokenizer.bos_id, eos_id=ByteTokenizer.eos_id, pad_id=ByteTokenizer.pad_id,
                     center_crop=False, mar_hidden=64, mar_latent=32, mar_heads=4)
@@ -343,7 +344,7 @@ class ViT(nn.Module):
         super().__init__()
         self.config = c
         self.patch_embed = PatchEmbed(c)
-        self.pos_embed = nn.Parameter(torch.randn(1, c.n_patches, c.dim) * 0.02)
+        self.pos_embed = nn.Parameter(nn.init.trunc_normal_(torch.empty(1, c.n_patches, c.dim), std=0.02))  # timm's init
         self.cls_token = nn.Parameter(torch.zeros(1, 1, c.dim)) if c.class_token else None
         self.reg_token = nn.Parameter(torch.zeros(1, c.registers, c.dim)) if c.registers else None
         self.n_prefix = int(c.class_token) + c.registers
@@ -567,7 +568,7 @@ class LoRALinear(nn.Module):
         self.base = base
         self.scale = alpha / rank
         w = base.weight
-        self.lora_A = nn.Parameter(torch.randn(rank, base.in_features, device=w.device, dtype=w.dtype) / rank)
+        self.lora_A = nn.Parameter(nn.init.normal_(torch.empty(rank, base.in_features, device=w.device, dtype=w.dtype), std=1 / rank))
         self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank, device=w.device, dtype=w.dtype))
         self.dropout = nn.Dropout(dropout)
 
@@ -832,7 +833,8 @@ class MetaVLA(nn.Module):
         stats = self.dataset_statistics[key]["action"]
         A = len(stats["q01"])
         was_training = self.training
-        self.eval()
+        if was_training:  # walking every module costs ~0.4 ms: only when needed
+            self.eval()
         input_ids, attention_mask, _ = self.tokenize(instructions)
         mask = self.expand_mask(attention_mask, 1)
         cache = KVCache()
@@ -849,7 +851,8 @@ class MetaVLA(nn.Module):
             if step + 1 < A:
                 h = self.llm.hidden(self.llm.embed_tokens(next_id[:, None]), torch.ones_like(next_id[:, None]), cache)
                 logits = self.llm.lm_head(h[:, -1]) + bias
-        self.train(was_training)
+        if was_training:
+            self.train()
         ids = torch.stack(tokens, dim=1).cpu().numpy()  # (B, A)
         actions = unnormalize(self.action_tokenizer.decode(ids), stats)
         return actions[0] if single else actions

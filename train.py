@@ -51,7 +51,7 @@ class TrainConfig:
     aux: str = "none"  # "none" | "1single+1bimanual" | "3single" | "5single+1bimanual"
     each: str = ""  # one suite as the only target (the "EACH" ablation); "" = all suites
     data: str = ""  # a directory of LIBERO-layout suites (one sub-directory of *_demo.hdf5 per suite)
-    aux_data: str = ""  # a directory of auxiliary tasks (LIBERO-layout HDF5 or LeRobot folders)
+    aux_data: str = ""  # real auxiliary tasks: every LeRobot v2 folder / *_demo.hdf5 in it (then --aux is ignored)
     init: str = ""  # start from a checkpoint directory (ours, or OpenVLA's HF layout)
     out: str = "runs/metavla"
     max_steps: int = 75_000  # paper: 75K steps for every MetaVLA variant
@@ -111,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default="", help="continue the run in this output directory")
     p.add_argument("--device", default="", help="cpu | cuda | cuda:N (default: cuda when available)")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice); 1 helps on a busy machine")
     for f in fields(TrainConfig):
         _add_flag(p, f.name, f.type, f.default)
     model_fields = {f.name: f for f in fields(mv.MetaVLAConfig)}
@@ -167,7 +168,19 @@ def load_suites(cfg: TrainConfig, tiny: bool):
     if cfg.each and cfg.each not in suites:
         raise TrainError(f"--each {cfg.each}: not a suite in {root} (have {', '.join(suites)})")
     aux = {}
-    aux_root = Path(cfg.aux_data) if cfg.aux_data else root / data.TOY_AUX
+    if cfg.aux_data:  # real auxiliary data: every LeRobot folder or *_demo.hdf5 file in the directory joins
+        aux_root = Path(cfg.aux_data)
+        if not aux_root.is_dir():
+            raise TrainError(f"--aux-data {aux_root}: no such directory (expected LeRobot v2 folders or *_demo.hdf5 files)")
+        for entry in sorted(aux_root.iterdir()):
+            if (entry / "meta" / "info.json").exists():
+                aux[entry.name] = data.LeRobotDataset(entry)
+            elif entry.name.endswith("_demo.hdf5"):
+                aux[entry.name.removesuffix("_demo.hdf5")] = data.LiberoSuite(entry)
+        if not aux:
+            raise TrainError(f"--aux-data {aux_root}: no LeRobot folders (meta/info.json) or *_demo.hdf5 files inside")
+        return suites, aux
+    aux_root = root / data.TOY_AUX
     for name in data.aux_tasks(cfg.aux):
         file = aux_root / f"{name}_demo.hdf5"
         if not file.exists():
@@ -342,6 +355,8 @@ def train(argv=None) -> dict:
         tiny, overrides = resume["tiny"], resume["model_overrides"]
     run = {"tiny": tiny, "model_overrides": overrides}
 
+    if args.threads:
+        torch.set_num_threads(args.threads)
     rank, world, local = (int(os.environ.get(k, d)) for k, d in (("RANK", 0), ("WORLD_SIZE", 1), ("LOCAL_RANK", 0)))
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and world > 1:

@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 import bench  # noqa: E402
 
 CHEAP = ("speedup_vs_transformers", "kv_cache_speedup", "mar_overhead", "load_peak_rss_ratio")
-ROW_KEYS = {"name", "ours", "baseline", "unit", "ratio", "ratio_is", "target", "met", "hardware", "note"}
+ROW_KEYS = {"name", "ours", "baseline", "unit", "ratio", "ratio_iqr", "ratio_is", "target", "met", "hardware", "note"}
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +50,8 @@ def test_quick_json_structure(quick_run):
             assert math.isfinite(r["baseline"]) and r["baseline"] > 0, r
         if r["ratio"] is not None:
             assert math.isfinite(r["ratio"]) and r["ratio"] > 0 and r["ratio_is"], r
+        if r["ratio_iqr"] is not None:
+            assert r["ratio_iqr"][0] <= r["ratio"] <= r["ratio_iqr"][1], r
         if r["target"] is not None:
             assert isinstance(r["met"], bool), r  # a target is always judged, whatever the outcome
         assert r["name"] in stdout  # every JSON row is also in the printed table
@@ -59,9 +61,11 @@ def test_quick_json_structure(quick_run):
 def test_paired_ratio_is_baseline_over_ours():
     fast = lambda: time.sleep(0.002)  # noqa: E731
     slow = lambda: time.sleep(0.006)  # noqa: E731
-    ours, baseline, ratio = bench.paired(fast, slow, rounds=3, warmup=0)
-    assert ours < baseline
-    assert 1.5 < ratio < 6  # ~3: the baseline takes three times as long
+    ours, baseline, ratios = bench.paired(fast, slow, rounds=3, warmup=0)
+    assert ours < baseline and len(ratios) == 3
+    r = bench.row("x", ours, baseline, "s", ratios, "b / o", "cpu")
+    assert 1.5 < r["ratio"] < 6  # ~3: the baseline takes three times as long
+    assert r["ratio_iqr"][0] <= r["ratio"] <= r["ratio_iqr"][1]
 
 
 def test_row_judges_targets_both_ways():
@@ -92,8 +96,13 @@ def test_gpu_latency_rows_dry_run_on_cpu():
     model and the CPU, so that the code a GPU run depends on has run at least once."""
     import torch
 
-    model = bench.tiny_policy(mar=True)
-    rows = bench.latency_rows(model, torch.device("cpu"), bench.QUICK, "dry", "cpu")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(bench.THREADS)  # as bench.main does: two threads on a shared 2-core machine crawl
+    try:
+        model = bench.tiny_policy(mar=True)
+        rows = bench.latency_rows(model, torch.device("cpu"), bench.QUICK, "dry", "cpu")
+    finally:
+        torch.set_num_threads(threads)
     assert [r["name"] for r in rows] == ["dry/prefill", "dry/predict_action B=1", f"dry/actions per s B={bench.GPU_BATCH}",
                                          "dry/decode step vs bandwidth"]
     for r in rows:

@@ -150,3 +150,28 @@ def test_a_short_tiny_run_learns(toy, tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["imitation_loss"] < rows[0]["imitation_loss"] - 1.0
     assert rows[-1]["action_accuracy"] > rows[0]["action_accuracy"]
+
+
+def test_real_auxiliary_data_directory_joins_the_context_bank(toy, tmp_path):
+    ckpt = run(toy, tmp_path, "--aux-data", str(toy / data.TOY_AUX), "--max-steps", "1")
+    n_aux = len(list((toy / data.TOY_AUX).glob("*_demo.hdf5")))
+    assert mv.MetaVLA.from_pretrained(ckpt).context[0].shape[0] == 2 * (4 + n_aux)
+
+
+def test_metavla_on_an_openvla_checkpoint_with_lora(toy, tmp_path):
+    """`--init <openvla dir> --recipe metavla --lora-rank R`: MAR and W_m added to the pretrained backbone,
+    a few CPU steps, then `--merge-lora` writes a plain checkpoint that acts."""
+    pytest.importorskip("timm")
+    import openvla_fixture
+
+    init = tmp_path / "openvla"
+    openvla_fixture.make_openvla_checkpoint(init)
+    flags = ["--init", str(init), "--data", str(toy), "--recipe", "metavla", "--lora-rank", "4", "--batch-size", "2",
+             "--K", "2", "--b-C", "1", "--context-fraction", "0.5", "--mar-hidden", "32", "--mar-latent", "16",
+             "--max-steps", "2", "--eval-trials", "0", "--merge-lora", "--out", str(tmp_path / "run")]
+    assert train.main(flags) == 0
+    model = mv.MetaVLA.from_pretrained(tmp_path / "run" / "checkpoint")
+    assert model.mar is not None and model.config.lora_rank == 0 and model.config.tokenizer == "sentencepiece"
+    bench = data.toy_benchmark("toy_object")
+    obs = bench.make_env(0).set_init_state(bench.get_task_init_states(0)[0])
+    assert model.predict_action(obs["agentview_image"][::-1, ::-1], bench.get_task(0).language, "toy_object").shape == (7,)
