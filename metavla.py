@@ -161,7 +161,7 @@ class MetaVLAConfig:
         llm = LlamaConfig(vocab_size=576, hidden=128, layers=3, heads=8, kv_heads=4, intermediate=256, rms_eps=1e-5)
         base = dict(towers=(tower,), llm=llm, tokenizer="byte", base_vocab=ByteTokenizer.vocab_size,
                     bos_id=ByteTokenizer.bos_id, eos_id=ByteTokenizer.eos_id, pad_id=ByteTokenizer.pad_id,
-                    center_crop=False, mar_hidden=64, mar_latent=32, mar_heads=4)
+                    center_crop=True, mar_hidden=64, mar_latent=32, mar_heads=4)
         return cls(**{**base, **overrides})
 
     @classmethod

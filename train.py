@@ -129,7 +129,7 @@ def _add_flag(p, name, type_name, default):
         p.add_argument(flag, type=kind, default=None, help=f"(default {default})")
 
 
-TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, K=200, b_C=16,
+TINY_DEFAULTS = dict(out="runs/tiny", max_steps=1500, batch_size=32, lr=1e-3, K=200, b_C=16,
                      log_every=25, eval_trials=5)
 
 
@@ -470,7 +470,7 @@ def closed_loop(ckpt: Path, suites: list, cfg: TrainConfig, device, out: Path) -
     result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", ",".join(toy), "--trials", str(cfg.eval_trials),
                                 "--results", str(out / "eval_results.jsonl"), "--device", str(device)])
     return {"success_rate": result["success_rate"],
-            "per_suite": {k: v["success_rate"] for k, v in result["per_suite"].items()}}
+            "per_suite": {k: v["success_rate"] for k, v in result["suites"].items()}}
 
 
 def main(argv=None) -> int:

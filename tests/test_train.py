@@ -175,3 +175,12 @@ def test_metavla_on_an_openvla_checkpoint_with_lora(toy, tmp_path):
     bench = data.toy_benchmark("toy_object")
     obs = bench.make_env(0).set_init_state(bench.get_task_init_states(0)[0])
     assert model.predict_action(obs["agentview_image"][::-1, ::-1], bench.get_task(0).language, "toy_object").shape == (7,)
+
+
+def test_closed_loop_evaluation_after_training(toy, tmp_path, capsys):
+    code = train.main(FAST + ["--data", str(toy), "--out", str(tmp_path), "--max-steps", "1", "--eval-trials", "1",
+                              "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(summary["per_suite"]) == set(data.TOY_SUITES) and 0.0 <= summary["success_rate"] <= 1.0
+    assert len((tmp_path / "eval_results.jsonl").read_text().splitlines()) == 40  # one trial of each of 40 tasks
