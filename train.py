@@ -65,6 +65,7 @@ class TrainConfig:
     b_C: int = 32  # samples drawn from each context task at every refresh (paper sec. 3.2.3)
     context_fraction: float = 0.2  # share of each in-domain suite's demos held out as its context set
     image_aug: bool = True  # random-resized crop + colour jitter (OpenVLA's LIBERO fine-tunes)
+    filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (REFERENCE s.5)
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
     log_every: int = 10
@@ -164,7 +165,7 @@ def load_suites(cfg: TrainConfig, tiny: bool):
     suite_dirs = sorted(d for d in root.iterdir() if d.is_dir() and d.name != data.TOY_AUX and any(d.glob("*.hdf5")))
     if not suite_dirs:
         raise TrainError(f"--data {root}: no suite directories with *_demo.hdf5 files inside")
-    suites = {d.name: data.LiberoSuite(d) for d in suite_dirs}
+    suites = {d.name: data.LiberoSuite(d, filter_noops=cfg.filter_noops) for d in suite_dirs}
     if cfg.each and cfg.each not in suites:
         raise TrainError(f"--each {cfg.each}: not a suite in {root} (have {', '.join(suites)})")
     aux = {}
@@ -368,7 +369,11 @@ def train(argv=None) -> dict:
     random.seed(cfg.seed + rank)
     np.random.seed(cfg.seed + rank)
 
+    if world > 1 and rank != 0:
+        torch.distributed.barrier()  # rank 0 first: it makes the toy demos if they are missing
     suites, aux = load_suites(cfg, tiny)
+    if world > 1 and rank == 0:
+        torch.distributed.barrier()
     target_bank, context_bank = make_banks(cfg, suites, aux, rank, world)
     model = build_model(cfg, tiny, overrides, device)  # same seed, so every rank starts from the same weights
     model.dataset_statistics = statistics(suites, aux)
