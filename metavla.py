@@ -157,7 +157,7 @@ class MetaVLAConfig:
         tower = ViTConfig(image_size=64, patch_size=16, dim=128, depth=2, heads=4, mlp_dim=512,
                           class_token=False, feature_layer=-1, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
         # Byte tokenizer: 3 specials + 256 bytes + 256 action ids = 515 ids, padded to a multiple of 64.
-        # 8 heads of 16: in short CPU runs more, narrower heads learned to read the patches sooner than 4 of 32.
+        # 8 heads of 16 rather than 4 of 32: a slightly lower L1 in a 500-step toy_goal probe (0.20 vs 0.23), one seed.
         llm = LlamaConfig(vocab_size=576, hidden=128, layers=3, heads=8, kv_heads=4, intermediate=256, rms_eps=1e-5)
         base = dict(towers=(tower,), llm=llm, tokenizer="byte", base_vocab=ByteTokenizer.vocab_size,
                     bos_id=ByteTokenizer.bos_id, eos_id=ByteTokenizer.eos_id, pad_id=ByteTokenizer.pad_id,
