@@ -51,7 +51,7 @@ class TrainConfig:
     aux: str = "none"  # "none" | "1single+1bimanual" | "3single" | "5single+1bimanual"
     each: str = ""  # one suite as the only target (the "EACH" ablation); "" = all suites
     data: str = ""  # a directory of LIBERO-layout suites (one sub-directory of *_demo.hdf5 per suite)
-    aux_data: str = ""  # real auxiliary tasks: every LeRobot v2 folder / *_demo.hdf5 in it (then --aux is ignored)
+    aux_data: str = ""  # real auxiliary tasks: every LeRobot v2 folder / *_demo.hdf5 in it (instead of --aux)
     init: str = ""  # start from a checkpoint directory (ours, or OpenVLA's HF layout)
     out: str = "runs/metavla"
     max_steps: int = 75_000  # paper: 75K steps for every MetaVLA variant
@@ -80,6 +80,9 @@ class TrainConfig:
         if not 0.0 < self.context_fraction < 1.0:
             raise ValueError(f"--context-fraction must be in (0, 1), got {self.context_fraction}")
         data.aux_tasks(self.aux)  # raises on an unknown --aux setting
+        if self.aux_data and self.aux != "none":  # both name the auxiliary tasks: silently dropping one would surprise
+            raise ValueError(f"--aux {self.aux} and --aux-data {self.aux_data}: give one (--aux picks toy auxiliary "
+                             "tasks, --aux-data takes every dataset in a directory)")
 
     @property
     def uses_mar(self) -> bool:

@@ -122,6 +122,7 @@ def test_two_gloo_processes_train_together(toy, tmp_path):
     (["--max-steps", "many"], "argument --max-steps: invalid int value: 'many'"),
     (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
     (["--each", "toy_kitchen"], "--each toy_kitchen: not a suite"),
+    (["--aux", "3single", "--aux-data", "/tmp"], "--aux 3single and --aux-data /tmp: give one"),
 ])
 def test_bad_input_fails_in_one_line(toy, tmp_path, flags, message):
     flags = flags if "--data" in flags else ["--data", str(toy), *flags]
