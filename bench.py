@@ -183,8 +183,8 @@ def row(name, ours, baseline, unit, ratio, ratio_is, hw, target=None, note="") -
     the median and their quartiles (`ratio_iqr`, the noise). It is compared with `target` (op, value)."""
     iqr = None
     if isinstance(ratio, (list, tuple)):
-        q1, _, q3 = statistics.quantiles(ratio, n=4, method="inclusive") if len(ratio) > 1 else ratio * 3
-        ratio, iqr = statistics.median(ratio), [q1, q3]
+        iqr = statistics.quantiles(ratio, n=4, method="inclusive")[::2] if len(ratio) > 1 else [ratio[0]] * 2  # [q1, q3]
+        ratio = statistics.median(ratio)
     met = None
     if target is not None and ratio is not None:
         op, value = target
