@@ -240,6 +240,34 @@ def test_toy_demos_round_trip(toy_dir):
     assert list(suites) == list(data.TOY_SUITES) and list(aux) == data.aux_tasks("1single+1bimanual")
 
 
+def test_training_labels_replayed_through_the_action_path_solve_their_demos(toy_dir):
+    """Everything between a stored action and the env, in both directions, without a network: LIBERO -> model
+    gripper convention, BOUNDS_Q99 normalisation, 256-bin tokens and back, un-normalisation, binarise + invert.
+    A sign or convention slip anywhere here would make every closed-loop episode fail, while the scripted
+    expert (which acts in LIBERO's convention directly) still scored 100 %."""
+    import evaluate
+    import metavla as mv
+
+    tokenizer = mv.ActionTokenizer(mv.ByteTokenizer.vocab_size)
+    for suite_name in data.TOY_SUITES:
+        suite, bench = data.LiberoSuite(toy_dir / suite_name), data.toy_benchmark(suite_name)
+        stats = suite.statistics()["action"]
+        names = bench.get_task_names()
+        for e, episode in enumerate(suite.episodes):
+            with h5py.File(episode.source, "r") as f:
+                start = f[f"data/{episode.key}/states"][0]
+            labels = data.normalize_actions(suite.actions[suite.episode_of == e], stats)  # what training sees
+            decoded = data.unnormalize_actions(tokenizer.decode(tokenizer.encode(labels)), stats)
+            env = bench.make_env(names.index(episode.task))
+            env.set_init_state(start)
+            done = False
+            for action in evaluate.gripper_to_env(decoded):
+                _, _, done, _ = env.step(action)
+                if done:
+                    break
+            assert done, f"{suite_name} {episode.task} {episode.key}: the replayed labels did not solve it"
+
+
 def _demo(actions, h=8, w=6):
     """A demo whose frame t is filled with value 10 * t except a marker pixel at the top-left (as stored)."""
     T = len(actions)
