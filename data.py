@@ -43,15 +43,15 @@ import torch
 import torch.nn.functional as F
 
 from toy_world import (  # re-exported: the toy world is part of data.py's API (CONTRACT)
-    ACTION_DIM, N_INIT_STATES, TOY_AUX, TOY_IMAGE_SIZE, TOY_SUITES, ToyEnv, ToyExpert, aux_tasks, max_steps, run_expert,
-    sample_state, task_seed, toy_benchmark)
+    ACTION_DIM, DEMO_NOISE, N_INIT_STATES, TOY_AUX, TOY_IMAGE_SIZE, TOY_SUITES, TOY_WORLD_VERSION, ToyEnv, ToyExpert,
+    aux_tasks, max_steps, run_expert, sample_state, task_seed, toy_benchmark)
 
 __all__ = [  # the public API (CONTRACT.md), toy world names included
     "DataError", "GRIPPER_DIMS", "compute_statistics", "normalize_actions", "unnormalize_actions", "gripper_to_model",
     "noop_keep_mask", "dataset_statistics", "preprocess_images", "write_libero_hdf5", "make_toy_demos", "Sample",
     "Episode", "LiberoSuite", "LeRobotDataset", "instruction_from_file_name", "open_toy_datasets", "close_files",
     "DatasetView", "split_demos", "check_disjoint", "Batch", "TargetBank", "ContextBank", "TOY_IMAGE_SIZE",
-    "TOY_SUITES", "TOY_AUX", "N_INIT_STATES", "ToyExpert", "aux_tasks", "max_steps", "toy_benchmark"]
+    "TOY_SUITES", "TOY_AUX", "TOY_WORLD_VERSION", "N_INIT_STATES", "ToyExpert", "aux_tasks", "max_steps", "toy_benchmark"]
 
 
 class DataError(ValueError):
@@ -291,7 +291,7 @@ def make_toy_demos(out_dir, n_per_task: int = 50, aux: bool = True, progress: bo
     tasks = [task for suite in suites for task in toy_benchmark(suite).tasks]
     bar = tqdm(total=len(tasks) * n_per_task, desc="toy demos", unit="demo", disable=not progress)
     for task in tasks:
-        env, expert = ToyEnv(task, TOY_IMAGE_SIZE), ToyExpert(seed=task_seed(task, "expert"))
+        env, expert = ToyEnv(task, TOY_IMAGE_SIZE), ToyExpert(noise=DEMO_NOISE, seed=task_seed(task, "expert"))
         rng = np.random.default_rng(task_seed(task, "demo"))
         demos = []
         for _ in range(n_per_task):
@@ -309,6 +309,7 @@ def make_toy_demos(out_dir, n_per_task: int = 50, aux: bool = True, progress: bo
         write_libero_hdf5(folder / f"{task.name}_demo.hdf5", demos, problem_info, env_args,
                           f"{task.problem_folder}/{task.bddl_file}")
     bar.close()
+    (Path(out_dir) / "VERSION").write_text(f"{TOY_WORLD_VERSION}\n")  # last: a half-made folder has none
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -22,7 +22,8 @@ Why it is easy on purpose: a tiny VLA (64 px image + instruction, no propriocept
 on a CPU must reach a useful success rate. Objects are large, saturated and well apart; the gripper
 looks different open, closed and holding (a held object is drawn small, inside closed fingers); the
 expert is a proportional controller whose dx, dy saturate at +-1 far away; success tolerances and the
-grasp radius are several pixels wide.
+grasp radius are several pixels wide; demos are recorded DART-style (noise executed, the clean action
+recorded), so they also show how to recover from a drift.
 
 Why the instruction is necessary: spatial tasks come in pairs that share one layout distribution with two
 identical bowls ("the left bowl" / "the right bowl"); an object task names one of three objects; all ten
@@ -50,6 +51,9 @@ import numpy as np
 TOY_IMAGE_SIZE = 64  # default render size; the tiny model consumes 64 px images (CONTRACT)
 TOY_SUITES = ("toy_spatial", "toy_object", "toy_goal", "toy_long")
 TOY_AUX = "toy_aux"  # the auxiliary tasks as one pseudo-suite (make_toy_demos writes them to toy_aux/)
+# Written next to the demos (VERSION) and checked before cached demos are reused; bumped whenever the demos
+# would change. 2: DART demos, close radius 0.04 (see the expert's constants below).
+TOY_WORLD_VERSION = 2
 N_INIT_STATES = 50  # LIBERO ships 50 initial states per task (REFERENCE s.5)
 ACTION_DIM = 7  # [dx, dy, dz, dax, day, daz, grip] per arm, LIBERO's OSC_POSE delta layout (REFERENCE s.5)
 GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0  # LIBERO's gripper convention on disk and in env actions (REFERENCE s.1)
@@ -64,13 +68,22 @@ HOME_JITTER = 0.02
 # The scripted expert: a proportional controller, a = clip(EXPERT_GAIN * (target - gripper) / MAX_STEP),
 # so |dx|, |dy| saturate at 1 farther than MAX_STEP / EXPERT_GAIN and shrink geometrically near the target.
 EXPERT_GAIN = 0.5
-EXPERT_CLOSE_RADIUS = 0.02  # it closes (and opens to place) within about a pixel of the target's centre
-EXPERT_NOISE = 0.05  # std of noise added to dx, dy (diversity across demos)
+# It closes (and opens to place) within 0.04 of the target's centre (2.5 px at 64 px): inside GRASP_RADIUS and
+# every place tolerance. Demos follow DART (Laskey et al. 2017, "DART: noise injection for robust imitation
+# learning"): the recorded label is the expert's clean action, the executed one adds noise to dx, dy, so the
+# demos visit the states a learner drifts into (past a target, beside it) and show the way back.
+# Measured with a policy that is given the gripper's exact state instead of the frame (README, "Why the tiny
+# policy fails"), toy_goal, 800 steps, one seed: 5 of 50 episodes with the old expert (radius 0.02, noise 0.05
+# executed and recorded; it overshot targets and never let go), 10 with radius 0.04 alone, 20 with radius 0.04
+# and DART at std 0.15 or 0.3, 0 with DART at radius 0.02.
+EXPERT_CLOSE_RADIUS = 0.04
+DEMO_NOISE = 0.15  # std of the executed noise on dx, dy while recording demos
 # dz and the rotations are exactly 0, not noise: BOUNDS_Q99 stretches any noise, however small, over the
 # whole [-1, 1] range, so noise there would make 5 of the 7 action tokens unpredictable; constant dims
 # are mapped to 0 instead (REFERENCE s.1), a token the model learns at once.
-# Episode limits: about twice the expert's longest episode over the 50 initial states (measured: 38, 37,
-# 33, 69, 35 steps; means 24, 24, 22, 46, 24). tests/test_data.py checks the expert within MAX_STEPS / 1.5.
+# Episode limits: about twice the expert's longest episode over the 50 initial states (measured: 36, 35,
+# 30, 63, 34 steps; means 22, 22, 20, 41, 22; the DART demos: at most 37, 39, 33, 68, 37).
+# tests/test_data.py checks the expert within MAX_STEPS / 1.5.
 MAX_STEPS = {"toy_spatial": 80, "toy_object": 80, "toy_goal": 70, "toy_long": 150, TOY_AUX: 80}
 
 
@@ -698,11 +711,12 @@ def toy_benchmark(suite: str) -> ToyBenchmark:
 
 class ToyExpert:
     """Scripted expert: per arm, go to the next unfinished subtask's object, close, carry it to the
-    destination, open. A proportional controller on dx, dy (saturating far away) plus a little noise;
-    dz and rotations 0; gripper exactly -1 / +1. It acts from the world state alone, so it recovers from
-    any state (a dropped object, a gripper closed on nothing)."""
+    destination, open. A proportional controller on dx, dy (saturating far away); dz and rotations 0;
+    gripper exactly -1 / +1. It acts from the world state alone, so it recovers from any state (a dropped
+    object, a gripper closed on nothing). `act` is the clean action; `perturb` adds the DART noise that
+    recording demos executes (std `noise`, 0 by default: the expert the evaluation loop runs)."""
 
-    def __init__(self, noise: float = EXPERT_NOISE, seed: int = 0):
+    def __init__(self, noise: float = 0.0, seed: int = 0):
         self.noise = noise
         self._rng = np.random.default_rng(seed)
 
@@ -712,9 +726,16 @@ class ToyExpert:
         for k in range(w.n_arms):
             target, grip = self._plan(w, k)
             a = action[ACTION_DIM * k:ACTION_DIM * (k + 1)]
-            a[:2] = EXPERT_GAIN * (target - w.arm[k]) / MAX_STEP + self.noise * self._rng.standard_normal(2)
+            a[:2] = EXPERT_GAIN * (target - w.arm[k]) / MAX_STEP
             a[6] = grip
         return np.clip(action, -1, 1).astype(np.float32)
+
+    def perturb(self, action: np.ndarray) -> np.ndarray:  # (A,) -> (A,): noise on every arm's dx, dy
+        out = np.array(action, dtype=np.float64)
+        if self.noise:
+            for k in range(len(out) // ACTION_DIM):
+                out[ACTION_DIM * k:ACTION_DIM * k + 2] += self.noise * self._rng.standard_normal(2)
+        return np.clip(out, -1, 1).astype(np.float32)
 
     @staticmethod
     def _plan(w: ToyWorld, k: int):  # -> (target xy (2,), gripper command)
@@ -735,20 +756,22 @@ class ToyExpert:
 
 def run_expert(env_or_world, expert: ToyExpert, limit: int, obs: dict | None = None) -> dict:
     """Roll the expert out from the current state until success or `limit` steps. Given `obs` (an env
-    and the observation of its current state), records the demo: obs before each action, actions and
-    states; without, it is the fast path (a ToyWorld, no pixels) and only the outcome comes back."""
+    and the observation of its current state), records the demo: obs before each action, the clean
+    actions (the labels) and states; the perturbed action is the one executed (DART). Without `obs`, it
+    is the fast path (a ToyWorld, no pixels) and only the outcome comes back."""
     world = getattr(env_or_world, "world", env_or_world)
     record = obs is not None
     frames, actions, states = [], [], []
     for t in range(limit):
-        action = expert.act(world)
+        label = expert.act(world)
+        executed = expert.perturb(label)
         if record:
             frames.append(obs)
             states.append(world.get_state())
-            actions.append(action)
-            obs, _, done, _ = env_or_world.step(action)
+            actions.append(label)
+            obs, _, done, _ = env_or_world.step(executed)
         else:
-            world.step(action)
+            world.step(executed)
             done = world.success()
         if done:
             return {"success": True, "steps": t + 1, "obs": frames, "actions": actions, "states": states}

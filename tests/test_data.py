@@ -240,9 +240,25 @@ def test_toy_demos_round_trip(toy_dir):
     assert list(suites) == list(data.TOY_SUITES) and list(aux) == data.aux_tasks("1single+1bimanual")
 
 
-def test_training_labels_replayed_through_the_action_path_solve_their_demos(toy_dir):
-    """Everything between a stored action and the env, in both directions, without a network: LIBERO -> model
-    gripper convention, BOUNDS_Q99 normalisation, 256-bin tokens and back, un-normalisation, binarise + invert.
+def test_demos_record_the_clean_action_and_execute_a_perturbed_one(toy_dir):
+    """DART: each stored action is the expert's clean action in the stored state, while the next stored
+    state comes from that action plus noise on dx, dy."""
+    task = data.toy_benchmark("toy_spatial").get_task(3)
+    with h5py.File(toy_dir / "toy_spatial" / f"{task.name}_demo.hdf5", "r") as f:
+        states, actions = f["data/demo_0/states"][:], f["data/demo_0/actions"][:]
+    world, moved_off = tw.ToyWorld(task), 0
+    for t in range(len(actions) - 1):
+        world.set_state(states[t])
+        np.testing.assert_allclose(actions[t], data.ToyExpert().act(world), atol=1e-6)
+        world.step(actions[t])
+        moved_off += not np.allclose(world.get_state()[:2], states[t + 1][:2], atol=1e-6)
+    assert moved_off >= (len(actions) - 1) // 2, (moved_off, len(actions))
+
+
+def test_expert_through_the_models_action_path_still_solves_the_tasks(toy_dir):
+    """Everything between an action label and the env, in both directions, without a network: LIBERO -> model
+    gripper convention, BOUNDS_Q99 normalisation with the suite's statistics, 256-bin tokens and back,
+    un-normalisation, binarise + invert. The expert's every action takes that path before it is executed.
     A sign or convention slip anywhere here would make every closed-loop episode fail, while the scripted
     expert (which acts in LIBERO's convention directly) still scored 100 %."""
     import evaluate
@@ -250,22 +266,18 @@ def test_training_labels_replayed_through_the_action_path_solve_their_demos(toy_
 
     tokenizer = mv.ActionTokenizer(mv.ByteTokenizer.vocab_size)
     for suite_name in data.TOY_SUITES:
-        suite, bench = data.LiberoSuite(toy_dir / suite_name), data.toy_benchmark(suite_name)
-        stats = suite.statistics()["action"]
-        names = bench.get_task_names()
-        for e, episode in enumerate(suite.episodes):
-            with h5py.File(episode.source, "r") as f:
-                start = f[f"data/{episode.key}/states"][0]
-            labels = data.normalize_actions(suite.actions[suite.episode_of == e], stats)  # what training sees
-            decoded = data.unnormalize_actions(tokenizer.decode(tokenizer.encode(labels)), stats)
-            env = bench.make_env(names.index(episode.task))
-            env.set_init_state(start)
-            done = False
-            for action in evaluate.gripper_to_env(decoded):
-                _, _, done, _ = env.step(action)
-                if done:
-                    break
-            assert done, f"{suite_name} {episode.task} {episode.key}: the replayed labels did not solve it"
+        stats = data.LiberoSuite(toy_dir / suite_name).statistics()["action"]
+        bench, expert = data.toy_benchmark(suite_name), data.ToyExpert()
+        for i in range(bench.n_tasks):
+            env = bench.make_env(i)
+            env.set_init_state(bench.get_task_init_states(i)[0])
+            done, steps = False, 0
+            while not done and steps < data.max_steps(suite_name):
+                label = data.normalize_actions(data.gripper_to_model(expert.act(env)[None]), stats)  # as trained on
+                decoded = data.unnormalize_actions(tokenizer.decode(tokenizer.encode(label)), stats)
+                _, _, done, _ = env.step(evaluate.gripper_to_env(decoded)[0])
+                steps += 1
+            assert done, f"{suite_name} task {i}: the expert through the action path did not succeed"
 
 
 def _demo(actions, h=8, w=6):

@@ -145,6 +145,16 @@ def test_empty_suite_and_mismatched_resume(toy, tmp_path):
         train.train(["--resume", str(tmp_path / "a"), "--recipe", "sft"])
 
 
+def test_stale_toy_cache_is_refused(tmp_path, monkeypatch):
+    """`--tiny` reuses toy_data/ only when its VERSION is this code's: older demos (here: no VERSION file,
+    as before version 2) would silently train on another expert's actions."""
+    (tmp_path / "toy_spatial").mkdir()
+    monkeypatch.setattr(train, "TOY_DATA_DIR", tmp_path)
+    with pytest.raises(train.TrainError, match=f"toy-world version 1, this code makes version {data.TOY_WORLD_VERSION}"):
+        train.train(["--tiny", "--max-steps", "1"])
+    assert (tmp_path / "toy_spatial").is_dir()  # the cache is left for the user to remove
+
+
 def test_a_short_tiny_run_learns(toy, tmp_path):
     """The laptop run in miniature: the imitation loss falls and action accuracy rises."""
     run(toy, tmp_path, "--max-steps", "60", "--batch-size", "16", "--log-every", "10")
