@@ -72,10 +72,9 @@ EXPERT_GAIN = 0.5
 # every place tolerance. Demos follow DART (Laskey et al. 2017, "DART: noise injection for robust imitation
 # learning"): the recorded label is the expert's clean action, the executed one adds noise to dx, dy, so the
 # demos visit the states a learner drifts into (past a target, beside it) and show the way back.
-# Measured with a policy that is given the gripper's exact state instead of the frame (README, "Why the tiny
-# policy fails"), toy_goal, 800 steps, one seed: 5 of 50 episodes with the old expert (radius 0.02, noise 0.05
-# executed and recorded; it overshot targets and never let go), 10 with radius 0.04 alone, 20 with radius 0.04
-# and DART at std 0.15 or 0.3, 0 with DART at radius 0.02.
+# Measured with a policy given the gripper's exact state instead of the frame (toy_goal, 800 steps, one seed;
+# README, "Why the tiny policy fails"): 5 of 50 episodes with version 1 (radius 0.02, noise 0.05 executed and
+# recorded), 10 with radius 0.04 alone, 20 with radius 0.04 and DART at std 0.15 or 0.3.
 EXPERT_CLOSE_RADIUS = 0.04
 DEMO_NOISE = 0.15  # std of the executed noise on dx, dy while recording demos
 # dz and the rotations are exactly 0, not noise: BOUNDS_Q99 stretches any noise, however small, over the

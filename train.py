@@ -163,10 +163,12 @@ def load_suites(cfg: TrainConfig, tiny: bool):
         if not (root / "toy_spatial").exists():
             print(f"making the toy demos in {root}/ (once; python data.py --make-toy {root})", file=sys.stderr)
             data.make_toy_demos(root)
-        version = (root / "VERSION").read_text().strip() if (root / "VERSION").exists() else "1"
-        if version != str(data.TOY_WORLD_VERSION):  # a cache from older code: never train on stale demos
-            raise TrainError(f"{root}/: toy demos of toy-world version {version}, this code makes version "
-                             f"{data.TOY_WORLD_VERSION}: delete the folder (a cache) or run python data.py --make-toy {root}")
+        # A cache from older code or an interrupted make (VERSION is written last): never train on it.
+        found = (root / "VERSION").read_text().strip() if (root / "VERSION").exists() else None
+        if found != str(data.TOY_WORLD_VERSION):
+            what = f"toy-world version {found}" if found else "no VERSION file (older code, or an interrupted make)"
+            raise TrainError(f"{root}/: {what}, this code makes toy-world version {data.TOY_WORLD_VERSION}: "
+                             f"delete the folder (a cache) or run python data.py --make-toy {root}")
     if not root.is_dir():
         raise TrainError(f"--data {root}: no such directory (expected one sub-directory of *_demo.hdf5 files per suite)")
     suite_dirs = sorted(d for d in root.iterdir() if d.is_dir() and d.name != data.TOY_AUX and any(d.glob("*.hdf5")))

@@ -146,11 +146,14 @@ def test_empty_suite_and_mismatched_resume(toy, tmp_path):
 
 
 def test_stale_toy_cache_is_refused(tmp_path, monkeypatch):
-    """`--tiny` reuses toy_data/ only when its VERSION is this code's: older demos (here: no VERSION file,
-    as before version 2) would silently train on another expert's actions."""
+    """`--tiny` reuses toy_data/ only when its VERSION is this code's: older demos would silently train on
+    another expert's actions, and a folder without VERSION may be an interrupted make."""
     (tmp_path / "toy_spatial").mkdir()
     monkeypatch.setattr(train, "TOY_DATA_DIR", tmp_path)
-    with pytest.raises(train.TrainError, match=f"toy-world version 1, this code makes version {data.TOY_WORLD_VERSION}"):
+    with pytest.raises(train.TrainError, match="no VERSION file"):
+        train.train(["--tiny", "--max-steps", "1"])
+    (tmp_path / "VERSION").write_text("1\n")
+    with pytest.raises(train.TrainError, match=f"toy-world version 1, this code makes toy-world version {data.TOY_WORLD_VERSION}"):
         train.train(["--tiny", "--max-steps", "1"])
     assert (tmp_path / "toy_spatial").is_dir()  # the cache is left for the user to remove
 
