@@ -153,7 +153,8 @@ def test_stale_toy_cache_is_refused(tmp_path, monkeypatch):
     with pytest.raises(train.TrainError, match="no VERSION file"):
         train.train(["--tiny", "--max-steps", "1"])
     (tmp_path / "VERSION").write_text("1\n")
-    with pytest.raises(train.TrainError, match=f"toy-world version 1, this code makes toy-world version {data.TOY_WORLD_VERSION}"):
+    expected = f"toy-world version 1, this code makes toy-world version {data.TOY_WORLD_VERSION}"
+    with pytest.raises(train.TrainError, match=expected):
         train.train(["--tiny", "--max-steps", "1"])
     assert (tmp_path / "toy_spatial").is_dir()  # the cache is left for the user to remove
 
