@@ -730,11 +730,10 @@ class ToyExpert:
         return np.clip(action, -1, 1).astype(np.float32)
 
     def perturb(self, action: np.ndarray) -> np.ndarray:  # (A,) -> (A,): noise on every arm's dx, dy
-        out = np.array(action, dtype=np.float64)
+        out = np.array(action, dtype=np.float64).reshape(-1, ACTION_DIM)  # (arms, 7)
         if self.noise:
-            for k in range(len(out) // ACTION_DIM):
-                out[ACTION_DIM * k:ACTION_DIM * k + 2] += self.noise * self._rng.standard_normal(2)
-        return np.clip(out, -1, 1).astype(np.float32)
+            out[:, :2] += self.noise * self._rng.standard_normal((len(out), 2))
+        return np.clip(out.ravel(), -1, 1).astype(np.float32)
 
     @staticmethod
     def _plan(w: ToyWorld, k: int):  # -> (target xy (2,), gripper command)
