@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 
 from toy_world import (  # re-exported: the toy world is part of data.py's API (CONTRACT)
-    ACTION_DIM, DEMO_NOISE, N_INIT_STATES, TOY_AUX, TOY_IMAGE_SIZE, TOY_SUITES, TOY_WORLD_VERSION, ToyEnv, ToyExpert,
+    ACTION_DIM, DEMO_GRIP_FLIP, DEMO_NOISE, N_INIT_STATES, TOY_AUX, TOY_IMAGE_SIZE, TOY_SUITES, TOY_WORLD_VERSION, ToyEnv, ToyExpert,
     aux_tasks, max_steps, run_expert, sample_state, task_seed, toy_benchmark)
 
 __all__ = [  # the public API (CONTRACT.md), toy world names included
@@ -291,7 +291,7 @@ def make_toy_demos(out_dir, n_per_task: int = 50, aux: bool = True, progress: bo
     tasks = [task for suite in suites for task in toy_benchmark(suite).tasks]
     bar = tqdm(total=len(tasks) * n_per_task, desc="toy demos", unit="demo", disable=not progress)
     for task in tasks:
-        env, expert = ToyEnv(task, TOY_IMAGE_SIZE), ToyExpert(noise=DEMO_NOISE, seed=task_seed(task, "expert"))
+        env, expert = ToyEnv(task, TOY_IMAGE_SIZE), ToyExpert(DEMO_NOISE, task_seed(task, "expert"), DEMO_GRIP_FLIP)
         rng = np.random.default_rng(task_seed(task, "demo"))
         demos = []
         for _ in range(n_per_task):
@@ -483,6 +483,14 @@ class LiberoSuite(EpisodeDataset):
             keep = noop_keep_mask(a) if self.filter_noops else np.ones(len(a), dtype=bool)
             episodes.append(Episode(path, key, task, instruction, np.flatnonzero(keep)))
             actions.append(gripper_to_model(a[keep]))
+
+    def states(self, episode: Episode) -> np.ndarray:  # -> (T, S) at the episode's kept frames
+        """data/demo_i/states: MuJoCo's flattened state in LIBERO files, ToyWorld's state vector in toy demos."""
+        key = f"data/{episode.key}/states"
+        states = _h5_dataset(episode.source, _h5(episode.source), key)[()]
+        if states.ndim != 2 or len(states) <= episode.frames.max(initial=0):
+            raise DataError(f"{episode.source}: {key} has shape {states.shape}, expected (T, S) with a row per step")
+        return states[episode.frames]
 
     def _frames(self, episode: Episode, frames: np.ndarray) -> list:
         key = f"data/{episode.key}/obs/agentview_rgb"

@@ -730,12 +730,15 @@ class MetaVLA(nn.Module):
 
     # -- the forward pass ---------------------------------------------------------------------------------
 
+    def patch_features(self, pixel_values):
+        """The towers' patch features side by side: (B, 3 * towers, S, S) -> (B, P, sum Dv)."""
+        per_tower = pixel_values.split(3, dim=1)  # 6 channels for the fused backbone, DINO first (REFERENCE s.3)
+        return torch.cat([tower(px) for tower, px in zip(self.towers, per_tower)], dim=-1)
+
     def embed(self, pixel_values, input_ids):
         """[BOS, patches, rest of the prompt] embeddings (OpenVLA's layout): (B, 1 + P + T - 1, C)."""
-        per_tower = pixel_values.split(3, dim=1)  # 6 channels for the fused backbone, DINO first (REFERENCE s.3)
-        patches = torch.cat([tower(px) for tower, px in zip(self.towers, per_tower)], dim=-1)  # (B, P, sum Dv)
         tok = self.llm.embed_tokens(input_ids)  # (B, T, C)
-        return torch.cat([tok[:, :1], self.projector(patches), tok[:, 1:]], dim=1)
+        return torch.cat([tok[:, :1], self.projector(self.patch_features(pixel_values)), tok[:, 1:]], dim=1)
 
     def expand_mask(self, mask, fill):
         """A per-token (B, T) tensor -> (B, 1 + P + T - 1) with `fill` at the patch positions."""

@@ -22,8 +22,9 @@ Why it is easy on purpose: a tiny VLA (64 px image + instruction, no propriocept
 on a CPU must reach a useful success rate. Objects are large, saturated and well apart; the gripper
 looks different open, closed and holding (a held object is drawn small, inside closed fingers); the
 expert is a proportional controller whose dx, dy saturate at +-1 far away; success tolerances and the
-grasp radius are several pixels wide; demos are recorded DART-style (noise executed, the clean action
-recorded), so they also show how to recover from a drift.
+grasp radius are several pixels wide; demos are recorded DART-style (noise on the moves and now and then a
+flipped gripper command executed, the clean action recorded), so they also show how to recover from a drift,
+a grasp closed too early and a drop.
 
 Why the instruction is necessary: spatial tasks come in pairs that share one layout distribution with two
 identical bowls ("the left bowl" / "the right bowl"); an object task names one of three objects; all ten
@@ -52,8 +53,8 @@ TOY_IMAGE_SIZE = 64  # default render size; the tiny model consumes 64 px images
 TOY_SUITES = ("toy_spatial", "toy_object", "toy_goal", "toy_long")
 TOY_AUX = "toy_aux"  # the auxiliary tasks as one pseudo-suite (make_toy_demos writes them to toy_aux/)
 # Written next to the demos (VERSION) and checked before cached demos are reused; bumped whenever the demos
-# would change. 2: DART demos, close radius 0.04 (see the expert's constants below).
-TOY_WORLD_VERSION = 2
+# would change. 2: DART demos, close radius 0.04 (see the expert's constants below). 3: DART on the gripper too.
+TOY_WORLD_VERSION = 3
 N_INIT_STATES = 50  # LIBERO ships 50 initial states per task (REFERENCE s.5)
 ACTION_DIM = 7  # [dx, dy, dz, dax, day, daz, grip] per arm, LIBERO's OSC_POSE delta layout (REFERENCE s.5)
 GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0  # LIBERO's gripper convention on disk and in env actions (REFERENCE s.1)
@@ -77,11 +78,15 @@ EXPERT_GAIN = 0.5
 # recorded), 10 with radius 0.04 alone, 20 with radius 0.04 and DART at std 0.15 or 0.3.
 EXPERT_CLOSE_RADIUS = 0.04
 DEMO_NOISE = 0.15  # std of the executed noise on dx, dy while recording demos
+# ... and the chance, per step, that the executed gripper command is the opposite one: a grasp closed too early
+# (an empty closed gripper) or an object dropped on the way. Without it the demos never show a closed empty
+# gripper, and a policy that closed too early carried on as if it held the object (measured in a trace, v2).
+DEMO_GRIP_FLIP = 0.05
 # dz and the rotations are exactly 0, not noise: BOUNDS_Q99 stretches any noise, however small, over the
 # whole [-1, 1] range, so noise there would make 5 of the 7 action tokens unpredictable; constant dims
 # are mapped to 0 instead (REFERENCE s.1), a token the model learns at once.
 # Episode limits: about twice the expert's longest episode over the 50 initial states (measured: 36, 35,
-# 30, 63, 34 steps; means 22, 22, 20, 41, 22; the DART demos: at most 37, 39, 33, 68, 37).
+# 30, 63, 34 steps; means 22, 22, 20, 41, 22; the version-3 demos: at most 46, 44, 39, 75, 41).
 # tests/test_data.py checks the expert within MAX_STEPS / 1.5.
 MAX_STEPS = {"toy_spatial": 80, "toy_object": 80, "toy_goal": 70, "toy_long": 150, TOY_AUX: 80}
 
@@ -611,6 +616,39 @@ class Renderer:
             np.copyto(img[r1:r2, c1:c2], rgb[r1 - r0:r2 - r0, c1 - c0:c2 - c0], where=m[..., None])
 
 
+# What the tiny tower is pre-trained to see (train.py, "Stage 0"): for each patch of the model's input, which
+# things have their centre in it, and where they are in *table* units. An absolute position makes a patch
+# feature say "the red box is at (0.31, 0.62)", which one attention head of the decoder can copy as it is.
+LOOKS = tuple(GAP)  # the gripper's three looks as class indices: open 0, holding 1, closed 2
+
+
+def patch_targets(world: ToyWorld, frame: int, crop: int, grid: int):
+    """Per-patch targets of one front-camera scene: the model sees the centred `crop` px square of a `frame` px
+    render, resized and cut into grid x grid patches (data.preprocess_images at evaluation).
+    -> present (P, 1 + K) float32: slot 0 a gripper, slot 1 + k an object of kind k, centred in patch p;
+       xy (P, 1 + K, 2) float32: its table position (0 where absent; one of two alike in one patch);
+       look (P,) int64: the gripper's look in the patch of its centre, -100 (ignored) elsewhere.
+    A held object is drawn small between the fingers: it shows as the gripper's look, not as its kind."""
+    if world.task.view != "front":
+        raise ValueError(f"{world.task.name}: patch targets exist for the front camera only, not {world.task.view!r}")
+    m, b = CAMERAS["front"]
+    top = (frame - crop) // 2
+    things = [(0, xy, LOOKS.index(gripper_look(world, k))) for k, xy in enumerate(world.arm)]
+    things += [(1 + int(kind), xy, -100) for j, (xy, kind) in enumerate(zip(world.pos, world.kinds))
+               if j not in world.held]
+    present = np.zeros((grid * grid, 1 + len(KINDS)), np.float32)
+    xy_out = np.zeros(present.shape + (2,), np.float32)
+    look = np.full(grid * grid, -100, np.int64)
+    for slot, xy, how in things:
+        centre = np.floor((xy @ m.T + b) * frame) + 0.5  # the upright pixel its sprite is pasted on (Renderer.pixels)
+        row, col = np.clip((centre - top) * grid // crop, 0, grid - 1).astype(int)
+        present[row * grid + col, slot] = 1
+        xy_out[row * grid + col, slot] = xy
+        if slot == 0:
+            look[row * grid + col] = how
+    return present, xy_out, look
+
+
 # ----------------------------------------------------------------------------------------------------
 # 6. Environment (LIBERO's OffScreenRenderEnv subset), benchmark (LIBERO's API), scripted expert
 
@@ -713,10 +751,11 @@ class ToyExpert:
     destination, open. A proportional controller on dx, dy (saturating far away); dz and rotations 0;
     gripper exactly -1 / +1. It acts from the world state alone, so it recovers from any state (a dropped
     object, a gripper closed on nothing). `act` is the clean action; `perturb` adds the DART noise that
-    recording demos executes (std `noise`, 0 by default: the expert the evaluation loop runs)."""
+    recording demos executes: std `noise` on dx, dy and a flipped gripper command with chance `grip_flip`
+    (both 0 by default: the expert the evaluation loop runs)."""
 
-    def __init__(self, noise: float = 0.0, seed: int = 0):
-        self.noise = noise
+    def __init__(self, noise: float = 0.0, seed: int = 0, grip_flip: float = 0.0):
+        self.noise, self.grip_flip = noise, grip_flip
         self._rng = np.random.default_rng(seed)
 
     def act(self, env) -> np.ndarray:  # env: ToyEnv or ToyWorld -> (A,) float32, LIBERO convention
@@ -729,10 +768,13 @@ class ToyExpert:
             a[6] = grip
         return np.clip(action, -1, 1).astype(np.float32)
 
-    def perturb(self, action: np.ndarray) -> np.ndarray:  # (A,) -> (A,): noise on every arm's dx, dy
+    def perturb(self, action: np.ndarray) -> np.ndarray:  # (A,) -> (A,): every arm's dx, dy and gripper
         out = np.array(action, dtype=np.float64).reshape(-1, ACTION_DIM)  # (arms, 7)
         if self.noise:
             out[:, :2] += self.noise * self._rng.standard_normal((len(out), 2))
+        if self.grip_flip:
+            flip = self._rng.random(len(out)) < self.grip_flip  # (arms,)
+            out[flip, 6] = -out[flip, 6]
         return np.clip(out.ravel(), -1, 1).astype(np.float32)
 
     @staticmethod

@@ -22,8 +22,10 @@ and bank state, so a resumed CPU run ends with exactly the weights of an uninter
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
+import math
 import os
 import random
 import sys
@@ -34,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 import data
 import loading
@@ -65,6 +68,9 @@ class TrainConfig:
     b_C: int = 32  # samples drawn from each context task at every refresh (paper sec. 3.2.3)
     context_fraction: float = 0.2  # share of each in-domain suite's demos held out as its context set
     image_aug: bool = True  # random-resized crop + colour jitter (OpenVLA's LIBERO fine-tunes)
+    vision_steps: int = 0  # stage 0, toy world only: pre-train the tower on the demos' states (0 = none)
+    vision_batch_size: int = 64
+    freeze_vision: bool = False  # keep the vision tower(s) fixed while the VLA trains
     filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (REFERENCE s.5)
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
@@ -75,8 +81,10 @@ class TrainConfig:
     def __post_init__(self):
         if self.recipe not in RECIPES:
             raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
-        if self.K < 1 or self.b_C < 1 or self.batch_size < 1:
-            raise ValueError("--K, --b-C and --batch-size must be positive")
+        if self.K < 1 or self.b_C < 1 or self.batch_size < 1 or self.vision_batch_size < 1:
+            raise ValueError("--K, --b-C, --batch-size and --vision-batch-size must be positive")
+        if self.vision_steps < 0:
+            raise ValueError(f"--vision-steps must be 0 or more, got {self.vision_steps}")
         if not 0.0 < self.context_fraction < 1.0:
             raise ValueError(f"--context-fraction must be in (0, 1), got {self.context_fraction}")
         data.aux_tasks(self.aux)  # raises on an unknown --aux setting
@@ -133,8 +141,11 @@ def _add_flag(p, name, type_name, default):
         p.add_argument(flag, type=kind, default=None, help=f"(default {default})")
 
 
+# The tiny run's tower is pre-trained (stage 0) and then frozen. No image augmentation: the frozen tower reports
+# absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
+# zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA).
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=1500, batch_size=32, lr=1e-3, K=200, b_C=16,
-                     log_every=25, eval_trials=5)
+                     log_every=25, eval_trials=5, vision_steps=1500, freeze_vision=True, image_aug=False)
 
 
 def parse_args(argv=None):
@@ -268,6 +279,86 @@ def refresh_context(model: mv.MetaVLA, bank, chunk: int = 64) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------------
+# Stage 0 (toy world): pre-train the vision tower on the demos' states
+#
+# OpenVLA's towers arrive pre-trained (DINOv2, SigLIP). A tiny tower trained from scratch together with the
+# decoder collapses instead: after 600 steps on toy_goal the action loss with every image swapped for another
+# frame's equals the loss with the right images (README, "How the tiny run learns to see"). The stand-in is a
+# short supervised stage on what the toy demos store besides the frames, the world's state. Per patch: which
+# things have their centre in it, where they are in table units, and the gripper's look
+# (toy_world.patch_targets). A linear head reads them off the patch features and is dropped afterwards; with
+# --freeze-vision the tower then stays as it is while the VLA trains on top of it.
+
+XY_WEIGHT = 10.0  # the position L1 (table units; 0.02 is 1.3 px) next to the BCE and CE terms (nats)
+
+
+def vision_samples(suites: dict) -> list:
+    """Every frame of the toy suites as (dataset, index, world of its task, stored state)."""
+    import toy_world
+
+    samples, worlds = [], {}
+    for name, ds in suites.items():
+        if name not in toy_world.SUITES or name == toy_world.TOY_AUX:
+            raise TrainError(f"--vision-steps: {name} is not a toy target suite; stage 0 learns from toy-world states "
+                             "(real towers come pre-trained: use --vision-steps 0)")
+        tasks = {t.name: t for t in toy_world.SUITES[name]}
+        first = 0
+        for episode in ds.episodes:
+            world = worlds.setdefault(episode.task, toy_world.ToyWorld(tasks[episode.task]))
+            states = ds.states(episode)  # (T, S)
+            samples += [(ds, first + t, world, state) for t, state in enumerate(states)]
+            first += len(states)
+    return samples
+
+
+def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: bool) -> dict:
+    """Stage 0: `cfg.vision_steps` AdamW steps (the VLA's --lr) on the per-patch targets of random frames of the
+    target suites, preprocessed as at evaluation. -> the last 50 steps' mean position errors, in frame pixels."""
+    import toy_world
+    from tqdm import tqdm
+
+    if len(model.towers) != 1:
+        raise TrainError(f"--vision-steps: stage 0 pre-trains a single tower (the tiny model's), not {len(model.towers)}")
+    samples = vision_samples(suites)
+    c, frame = model.config, next(iter(suites.values())).image_shape[0]
+    crop = round(frame * math.sqrt(data.CROP_AREA)) if c.center_crop else frame  # the evaluation-time crop
+    grid, K = c.image_size // c.towers[0].patch_size, 1 + len(toy_world.KINDS)  # K slots: the gripper + each kind
+    device = model.llm.lm_head.weight.device
+    head = nn.Linear(c.towers[0].dim, 3 * K + len(toy_world.LOOKS)).to(device)  # presence, x y, look per patch
+    optimizer = torch.optim.AdamW(list(model.towers.parameters()) + list(head.parameters()), lr=cfg.lr,
+                                  weight_decay=cfg.weight_decay)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    t0, window = time.time(), collections.deque(maxlen=50)  # (loss, gripper px, object px) of recent steps
+    bar = tqdm(range(cfg.vision_steps), desc="stage 0: vision", disable=not show, dynamic_ncols=True)
+    for step in bar:
+        picks = [samples[i] for i in torch.randint(len(samples), (cfg.vision_batch_size,), generator=generator)]
+        images = np.stack([ds.load([i])[0][0] for ds, i, _, _ in picks])  # (B, H, W, 3) upright
+        targets = []
+        for _, _, world, state in picks:
+            world.set_state(state)
+            targets.append(toy_world.patch_targets(world, frame, crop, grid))
+        present, xy, look = (torch.as_tensor(np.stack(t)).to(device) for t in zip(*targets))  # (B, P, K) (B, P, K, 2) (B, P)
+        out = head(model.patch_features(model.preprocess(images)))  # (B, P, 3K + 3)
+        logits, xy_hat, look_logits = out[..., :K], out[..., K:3 * K].unflatten(-1, (K, 2)), out[..., 3 * K:]
+        err = (xy_hat - xy).abs() * present[..., None]  # (B, P, K, 2), only where a thing is
+        loss = (F.binary_cross_entropy_with_logits(logits, present) + XY_WEIGHT * err.sum() / (2 * present.sum())
+                + F.cross_entropy(look_logits.flatten(0, 1), look.flatten(), ignore_index=mv.IGNORE_INDEX))
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        pixels = err.detach() * frame  # table units -> frame px, mean per axis below
+        window.append((loss.item(), pixels[..., 0, :].sum().item() / (2 * present[..., 0].sum().item()),
+                       pixels[..., 1:, :].sum().item() / (2 * present[..., 1:].sum().item())))
+        if (step + 1) % 25 == 0:
+            _, gripper_px, object_px = np.mean(window, axis=0)
+            bar.set_postfix(loss=f"{loss.item():.3f}", gripper_px=f"{gripper_px:.2f}", object_px=f"{object_px:.2f}")
+    bar.close()
+    _, gripper_px, object_px = np.mean(window, axis=0)
+    return {"vision_steps": cfg.vision_steps, "vision_seconds": round(time.time() - t0, 1),
+            "vision_gripper_px": round(float(gripper_px), 2), "vision_object_px": round(float(object_px), 2)}
+
+
+# ----------------------------------------------------------------------------------------------------
 # Checkpoints and resume
 
 
@@ -386,6 +477,16 @@ def train(argv=None) -> dict:
     target_bank, context_bank = make_banks(cfg, suites, aux, rank, world)
     model = build_model(cfg, tiny, overrides, device)  # same seed, so every rank starts from the same weights
     model.dataset_statistics = statistics(suites, aux)
+    vision = {}
+    if cfg.vision_steps and not resume:  # a resumed run reads the pre-trained tower from its checkpoint
+        chosen = {cfg.each: suites[cfg.each]} if cfg.each else suites
+        vision = pretrain_vision(model, chosen, cfg, show=rank == 0)
+        if rank == 0:
+            print(f"stage 0: {cfg.vision_steps} vision steps in {vision['vision_seconds']:.0f} s; the tower places the "
+                  f"gripper within {vision['vision_gripper_px']} px and objects within {vision['vision_object_px']} px "
+                  "(mean error per axis)", file=sys.stderr)
+    if cfg.freeze_vision:
+        model.towers.requires_grad_(False)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
@@ -455,7 +556,7 @@ def train(argv=None) -> dict:
         context_bank.load_state_dict(last_draw)
         refresh_context(model, context_bank)
         context_bank.load_state_dict(after)
-    summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux}
+    summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux, **vision}
     if is_main:
         metrics_file.close()
         ckpt = save_checkpoint(model, cfg, {**run, "last_draw": last_draw, "training_context": training_context},
@@ -467,15 +568,15 @@ def train(argv=None) -> dict:
               f"imitation loss {last['imitation_loss']:.3f}, L1 {last['l1_loss']:.4f}\n"
               f"checkpoint {ckpt}\ncurves {out / 'curves.png'}", file=sys.stderr)
         if cfg.eval_trials:
-            summary.update(closed_loop(ckpt, sorted(suites), cfg, device, out))
+            summary.update(closed_loop(ckpt, [cfg.each] if cfg.each else sorted(suites), cfg, device, out))
     if world > 1:
         torch.distributed.destroy_process_group()
     return summary
 
 
 def closed_loop(ckpt: Path, suites: list, cfg: TrainConfig, device, out: Path) -> dict:
-    """After training: success rates through evaluate.py's rollout loop (toy suites only: LIBERO
-    evaluation is its own, much longer, command)."""
+    """After training: success rates on the target suites through evaluate.py's rollout loop (toy suites
+    only: LIBERO evaluation is its own, much longer, command)."""
     import evaluate
 
     toy = [s for s in suites if s.startswith("toy_")]

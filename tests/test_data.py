@@ -145,6 +145,48 @@ def test_holding_is_visible():
     assert 0 < red.sum() < 30  # only the small held disc is red now: the box is in the hand
 
 
+def test_patch_targets_name_the_patch_where_each_thing_is_drawn():
+    """Stage 0's targets (train.py) against the pixels: the patch patch_targets names for each object holds the
+    centre of that object's own colour in the image the model sees (the evaluation crop and resize), with the
+    world's position; the gripper is in exactly one patch, with its look."""
+    bench = data.toy_benchmark("toy_object")
+    frame, grid = tw.TOY_IMAGE_SIZE, 4
+    crop = round(frame * math.sqrt(data.CROP_AREA))
+    gripper_colours = [c for look in tw.GRIPPER_LOOK.values() for c in look]
+    env, checked = bench.make_env(0), 0
+    for state in bench.get_task_init_states(0)[:10]:
+        obs = env.set_init_state(state)
+        w = env.world
+        px = data.preprocess_images(obs["agentview_image"][::-1, ::-1], frame, [(0, 0, 0)], [(1, 1, 1)])[0]
+        img = px.permute(1, 2, 0).numpy() * 255  # (S, S, 3) what the tower sees
+        present, xy, look = tw.patch_targets(w, frame, crop, grid)
+        assert present.sum() == 1 + len(w.kinds)
+        for j, kind in enumerate(w.kinds):
+            colour = np.array(tw.KINDS[kind].colour)
+            if tw.KINDS[kind].shape not in ("box", "can") or np.abs(np.array(gripper_colours) - colour).max(-1).min() < 12:
+                continue  # solid sprites only (the basket is a rim around a lighter inside), not the gripper's colours
+            mask = np.abs(img - colour).max(-1) < 12  # its fill colour, blur excluded
+            centre = np.argwhere(mask).mean(0) + 0.5  # (row, col) in the model's input, pixel centres
+            side = frame / grid
+            if np.min(np.abs(centre - side * np.round(centre / side))) < 1.5:
+                continue  # within the resize blur of a patch edge: either patch may be right
+            row, col = (centre // side).astype(int)
+            assert present[row * grid + col, 1 + kind] == 1, (tw.KINDS[kind].name, row, col)
+            checked += 1
+            np.testing.assert_allclose(xy[row * grid + col, 1 + kind], w.pos[j], atol=1e-6)
+        gripper = np.flatnonzero(present[:, 0])
+        assert len(gripper) == 1 and look[gripper[0]] == tw.LOOKS.index("open") and (look >= 0).sum() == 1
+        np.testing.assert_allclose(xy[gripper[0], 0], w.arm[0], atol=1e-6)
+    assert checked >= 10
+    w.arm[0] = w.pos[1]  # over the named object, then close: it is in the hand, no longer a patch of its kind
+    env.step([0, 0, 0, 0, 0, 0, 1.0])
+    present, _, look = tw.patch_targets(w, frame, crop, grid)
+    assert present[:, 1 + w.kinds[1]].sum() == 0 and look[present[:, 0] == 1] == [tw.LOOKS.index("holding")]
+    side = data.toy_benchmark(tw.TOY_AUX)
+    with pytest.raises(ValueError, match="front camera only"):
+        tw.patch_targets(side.make_env(0).world, frame, crop, grid)
+
+
 def _swap_bowls(state, n_arms=1):
     s = state.copy()
     a, b = 4 * n_arms, 4 * n_arms + 3
@@ -253,6 +295,22 @@ def test_demos_record_the_clean_action_and_execute_a_perturbed_one(toy_dir):
         world.step(actions[t])
         moved_off += not np.allclose(world.get_state()[:2], states[t + 1][:2], atol=1e-6)
     assert moved_off >= (len(actions) - 1) // 2, (moved_off, len(actions))
+
+
+def test_demos_show_the_recovery_from_an_early_close_and_a_drop(toy_dir):
+    """DART on the gripper: the executed command is now and then the opposite one, so the demos hold empty
+    closed grippers (labelled: open) and objects dropped on the way (labelled, just before: keep closed)."""
+    empty, drops = 0, 0
+    for file in sorted((toy_dir / "toy_goal").glob("*_demo.hdf5")):
+        with h5py.File(file, "r") as f:
+            for key in f["data"]:
+                states, actions = f[f"data/{key}/states"][:], f[f"data/{key}/actions"][:]
+                closed, held = states[:, 2] > 0.5, states[:, 3]  # arm 0: [x, y, closed, held]
+                assert np.all(actions[closed & (held < 0), 6] == tw.GRIP_OPEN)
+                empty += int(np.sum(closed & (held < 0)))
+                dropped = (held[:-1] >= 0) & (held[1:] < 0) & (actions[:-1, 6] == tw.GRIP_CLOSE)
+                drops += int(dropped.sum())
+    assert empty > 0 and drops > 0, (empty, drops)
 
 
 def test_expert_through_the_models_action_path_still_solves_the_tasks(toy_dir):

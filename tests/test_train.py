@@ -1,5 +1,6 @@
 """train.py: every recipe runs, resume is exact, LoRA touches only what it should, two Gloo processes
 train together, and bad input fails in one line."""
+import dataclasses
 import json
 import os
 import socket
@@ -17,7 +18,7 @@ import train
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--tiny", "--batch-size", "4", "--K", "2", "--b-C", "2", "--eval-trials", "0", "--log-every", "1",
-        "--context-fraction", "0.5"]  # 2 demos per task: one target, one context
+        "--context-fraction", "0.5", "--vision-steps", "2", "--vision-batch-size", "4"]  # 2 demos per task: one target, one context
 
 
 @pytest.fixture(scope="module")
@@ -167,6 +168,41 @@ def test_a_short_tiny_run_learns(toy, tmp_path):
     assert rows[-1]["action_accuracy"] > rows[0]["action_accuracy"]
 
 
+def test_stage_0_learns_where_things_are(toy):
+    """The tower's pre-training on the toy states: its position errors fall well below a fresh tower's."""
+    cfg = train.TrainConfig(data=str(toy), vision_batch_size=16, lr=1e-3)
+    suites, _ = train.load_suites(cfg, tiny=True)
+    errors = []
+    for steps in (1, 80):
+        torch.manual_seed(0)
+        model = mv.MetaVLA(mv.MetaVLAConfig.tiny())
+        errors.append(train.pretrain_vision(model, suites, dataclasses.replace(cfg, vision_steps=steps), show=False))
+    assert errors[1]["vision_gripper_px"] < 0.5 * errors[0]["vision_gripper_px"]
+    assert errors[1]["vision_object_px"] < 0.5 * errors[0]["vision_object_px"]
+
+
+def test_a_frozen_tower_stays_as_stage_0_left_it(toy, tmp_path):
+    one = weights(run(toy, tmp_path / "one", "--vision-steps", "5", "--max-steps", "1"))
+    three = weights(run(toy, tmp_path / "three", "--vision-steps", "5", "--max-steps", "3"))
+    free = weights(run(toy, tmp_path / "free", "--vision-steps", "5", "--max-steps", "3", "--no-freeze-vision"))
+    fresh = mv.MetaVLA(mv.MetaVLAConfig.tiny()).state_dict()
+    tower = [k for k in one if k.startswith("towers.")]
+    assert tower and all(torch.equal(one[k], three[k]) for k in tower)
+    assert not all(torch.equal(one[k], free[k]) for k in tower)
+    assert not torch.equal(one["towers.0.pos_embed"], fresh["towers.0.pos_embed"].to(one["towers.0.pos_embed"].dtype))
+    assert not torch.equal(one["llm.lm_head.weight"], three["llm.lm_head.weight"])
+
+
+def test_stage_0_needs_toy_suites(toy, tmp_path, capsys):
+    (tmp_path / "libero").mkdir()
+    (tmp_path / "libero" / "libero_goal").symlink_to(toy / "toy_goal")
+    assert train.main(FAST + ["--data", str(tmp_path / "libero"), "--out", str(tmp_path / "run")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "--vision-steps: libero_goal is not a toy target suite" in lines[0] and "--vision-steps 0" in lines[0]
+    assert train.main(FAST + ["--data", str(tmp_path / "libero"), "--out", str(tmp_path / "run"),
+                              "--vision-steps", "0", "--max-steps", "1"]) == 0
+
+
 def test_real_auxiliary_data_directory_joins_the_context_bank(toy, tmp_path):
     ckpt = run(toy, tmp_path, "--aux-data", str(toy / data.TOY_AUX), "--max-steps", "1")
     n_aux = len(list((toy / data.TOY_AUX).glob("*_demo.hdf5")))
@@ -199,3 +235,9 @@ def test_closed_loop_evaluation_after_training(toy, tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(summary["per_suite"]) == set(data.TOY_SUITES) and 0.0 <= summary["success_rate"] <= 1.0
     assert len((tmp_path / "eval_results.jsonl").read_text().splitlines()) == 40  # one trial of each of 40 tasks
+    code = train.main(FAST + ["--data", str(toy), "--out", str(tmp_path / "each"), "--max-steps", "1", "--eval-trials",
+                              "1", "--each", "toy_goal", "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(summary["per_suite"]) == {"toy_goal"}  # --each: the one suite it trained on
+    assert len((tmp_path / "each" / "eval_results.jsonl").read_text().splitlines()) == 10
