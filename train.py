@@ -292,11 +292,12 @@ def refresh_context(model: mv.MetaVLA, bank, chunk: int = 64) -> dict:
 XY_WEIGHT = 10.0  # the position L1 (table units; 0.02 is 1.3 px) next to the BCE and CE terms (nats)
 
 
-def vision_samples(suites: dict) -> list:
-    """Every frame of the toy suites as (dataset, index, world of its task, stored state)."""
+def vision_samples(suites: dict) -> tuple:
+    """Every frame of the toy suites as (dataset, index, world of its task, stored state), and the set of
+    object kinds their scenes hold."""
     import toy_world
 
-    samples, worlds = [], {}
+    samples, worlds, kinds = [], {}, set()
     for name, ds in suites.items():
         if name not in toy_world.SUITES or name == toy_world.TOY_AUX:
             raise TrainError(f"--vision-steps: {name} is not a toy target suite; stage 0 learns from toy-world states "
@@ -308,7 +309,9 @@ def vision_samples(suites: dict) -> list:
             states = ds.states(episode)  # (T, S)
             samples += [(ds, first + t, world, state) for t, state in enumerate(states)]
             first += len(states)
-    return samples
+            world.set_state(states[0])  # an episode keeps its objects
+            kinds.update(int(k) for k in world.kinds)
+    return samples, kinds
 
 
 def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: bool) -> dict:
@@ -319,10 +322,13 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
 
     if len(model.towers) != 1:
         raise TrainError(f"--vision-steps: stage 0 pre-trains a single tower (the tiny model's), not {len(model.towers)}")
-    samples = vision_samples(suites)
+    samples, kinds = vision_samples(suites)
     c, frame = model.config, next(iter(suites.values())).image_shape[0]
     crop = round(frame * math.sqrt(data.CROP_AREA)) if c.center_crop else frame  # the evaluation-time crop
-    grid, K = c.image_size // c.towers[0].patch_size, 1 + len(toy_world.KINDS)  # K slots: the gripper + each kind
+    # Slots: the gripper and each kind these suites' scenes hold. Slots that are never present would only dilute
+    # the presence loss (BCE is a mean over slots): of all 31 slots, toy_goal's 6 would carry a fifth of it.
+    slots = [0] + [1 + k for k in sorted(kinds)]
+    grid, K = c.image_size // c.towers[0].patch_size, len(slots)
     device = model.llm.lm_head.weight.device
     head = nn.Linear(c.towers[0].dim, 3 * K + len(toy_world.LOOKS)).to(device)  # presence, x y, look per patch
     optimizer = torch.optim.AdamW(list(model.towers.parameters()) + list(head.parameters()), lr=cfg.lr,
@@ -336,7 +342,8 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
         targets = []
         for _, _, world, state in picks:
             world.set_state(state)
-            targets.append(toy_world.patch_targets(world, frame, crop, grid))
+            present, xy, look = toy_world.patch_targets(world, frame, crop, grid)
+            targets.append((present[:, slots], xy[:, slots], look))
         present, xy, look = (torch.as_tensor(np.stack(t)).to(device) for t in zip(*targets))  # (B, P, K) (B, P, K, 2) (B, P)
         out = head(model.patch_features(model.preprocess(images)))  # (B, P, 3K + 3)
         logits, xy_hat, look_logits = out[..., :K], out[..., K:3 * K].unflatten(-1, (K, 2)), out[..., 3 * K:]
