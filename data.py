@@ -43,8 +43,8 @@ import torch
 import torch.nn.functional as F
 
 from toy_world import (  # re-exported: the toy world is part of data.py's API (CONTRACT)
-    ACTION_DIM, DEMO_GRIP_FLIP, DEMO_NOISE, N_INIT_STATES, TOY_AUX, TOY_IMAGE_SIZE, TOY_SUITES, TOY_WORLD_VERSION, ToyEnv, ToyExpert,
-    aux_tasks, max_steps, run_expert, sample_state, task_seed, toy_benchmark)
+    ACTION_DIM, DEMO_GRIP_FLIP, DEMO_NOISE, N_INIT_STATES, TOY_AUX, TOY_IMAGE_SIZE, TOY_SUITES, TOY_WORLD_VERSION,
+    ToyEnv, ToyExpert, aux_tasks, max_steps, run_expert, sample_state, task_seed, toy_benchmark)
 
 __all__ = [  # the public API (CONTRACT.md), toy world names included
     "DataError", "GRIPPER_DIMS", "compute_statistics", "normalize_actions", "unnormalize_actions", "gripper_to_model",

@@ -163,7 +163,8 @@ def test_patch_targets_name_the_patch_where_each_thing_is_drawn():
         assert present.sum() == 1 + len(w.kinds)
         for j, kind in enumerate(w.kinds):
             colour = np.array(tw.KINDS[kind].colour)
-            if tw.KINDS[kind].shape not in ("box", "can") or np.abs(np.array(gripper_colours) - colour).max(-1).min() < 12:
+            like_gripper = np.abs(np.array(gripper_colours) - colour).max(-1).min() < 12
+            if tw.KINDS[kind].shape not in ("box", "can") or like_gripper:
                 continue  # solid sprites only (the basket is a rim around a lighter inside), not the gripper's colours
             mask = np.abs(img - colour).max(-1) < 12  # its fill colour, blur excluded
             centre = np.argwhere(mask).mean(0) + 0.5  # (row, col) in the model's input, pixel centres

@@ -18,7 +18,8 @@ import train
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--tiny", "--batch-size", "4", "--K", "2", "--b-C", "2", "--eval-trials", "0", "--log-every", "1",
-        "--context-fraction", "0.5", "--vision-steps", "2", "--vision-batch-size", "4"]  # 2 demos per task: one target, one context
+        "--context-fraction", "0.5",  # 2 demos per task: one target, one context
+        "--vision-steps", "2", "--vision-batch-size", "4"]
 
 
 @pytest.fixture(scope="module")
@@ -198,7 +199,8 @@ def test_stage_0_needs_toy_suites(toy, tmp_path, capsys):
     (tmp_path / "libero" / "libero_goal").symlink_to(toy / "toy_goal")
     assert train.main(FAST + ["--data", str(tmp_path / "libero"), "--out", str(tmp_path / "run")]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and "--vision-steps: libero_goal is not a toy target suite" in lines[0] and "--vision-steps 0" in lines[0]
+    assert len(lines) == 1 and "--vision-steps: libero_goal is not a toy target suite" in lines[0]
+    assert "--vision-steps 0" in lines[0]
     assert train.main(FAST + ["--data", str(tmp_path / "libero"), "--out", str(tmp_path / "run"),
                               "--vision-steps", "0", "--max-steps", "1"]) == 0
 
