@@ -14,6 +14,8 @@ One step (DESIGN.md, "One training step"):
 
 Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
 the paper's default; auxiliary tasks enter the *context bank* only), `metavla-stochastic` (+ latent path).
+Before step 1 of a tiny run, stage 0 pre-trains the vision tower on the toy world's state and freezes it
+(`--vision-steps`, `--freeze-vision`): the stand-in for OpenVLA's pre-trained towers (section "Stage 0").
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
 Checkpoints are the directory of DESIGN.md, written atomically; `--resume` restores optimiser, step, RNG
