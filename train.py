@@ -43,6 +43,7 @@ import torch.nn.functional as F
 import data
 import loading
 import metavla as mv
+import toy_world
 
 RECIPES = ("sft", "metavla", "metavla-stochastic")
 TOY_DATA_DIR = Path("toy_data")  # where `--tiny` caches the toy demos (python data.py --make-toy)
@@ -212,11 +213,16 @@ def load_suites(cfg: TrainConfig, tiny: bool):
     return suites, aux
 
 
+def target_suites(cfg: TrainConfig, suites: dict) -> dict:
+    """The suites a run learns (and is evaluated on): all in-domain suites, or the one of `--each`."""
+    return {cfg.each: suites[cfg.each]} if cfg.each else suites
+
+
 def make_banks(cfg: TrainConfig, suites: dict, aux: dict, rank: int, world: int):
     """The paper's two banks (sec. 3.2.2). MetaVLA: each in-domain suite split into target and context
     demos; the context bank holds the context splits plus the auxiliary tasks. SFT: whole suites as
     targets, auxiliary tasks as extra targets, no context bank."""
-    chosen = {cfg.each: suites[cfg.each]} if cfg.each else suites
+    chosen = target_suites(cfg, suites)
     if not cfg.uses_mar:
         targets = list(chosen.values()) + list(aux.values())
         return data.TargetBank(targets, cfg.batch_size, cfg.seed, rank=rank, world_size=world), None
@@ -297,8 +303,6 @@ XY_WEIGHT = 10.0  # the position L1 (table units; 0.02 is 1.3 px) next to the BC
 def vision_samples(suites: dict) -> tuple:
     """Every frame of the toy suites as (dataset, index, world of its task, stored state), and the set of
     object kinds their scenes hold."""
-    import toy_world
-
     samples, worlds, kinds = [], {}, set()
     for name, ds in suites.items():
         if name not in toy_world.SUITES or name == toy_world.TOY_AUX:
@@ -319,7 +323,6 @@ def vision_samples(suites: dict) -> tuple:
 def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: bool) -> dict:
     """Stage 0: `cfg.vision_steps` AdamW steps (the VLA's --lr) on the per-patch targets of random frames of the
     target suites, preprocessed as at evaluation. -> the last 50 steps' mean position errors, in frame pixels."""
-    import toy_world
     from tqdm import tqdm
 
     if len(model.towers) != 1:
@@ -488,8 +491,7 @@ def train(argv=None) -> dict:
     model.dataset_statistics = statistics(suites, aux)
     vision = {}
     if cfg.vision_steps and not resume:  # a resumed run reads the pre-trained tower from its checkpoint
-        chosen = {cfg.each: suites[cfg.each]} if cfg.each else suites
-        vision = pretrain_vision(model, chosen, cfg, show=rank == 0)
+        vision = pretrain_vision(model, target_suites(cfg, suites), cfg, show=rank == 0)
         if rank == 0:
             print(f"stage 0: {cfg.vision_steps} vision steps in {vision['vision_seconds']:.0f} s; the tower places the "
                   f"gripper within {vision['vision_gripper_px']} px and objects within {vision['vision_object_px']} px "
@@ -521,7 +523,7 @@ def train(argv=None) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
         n_trainable = sum(p.numel() for p in trainable)
-        print(f"recipe {cfg.recipe} | aux {cfg.aux} | targets {', '.join([cfg.each] if cfg.each else suites)} | "
+        print(f"recipe {cfg.recipe} | aux {cfg.aux} | targets {', '.join(target_suites(cfg, suites))} | "
               f"{n_trainable / 1e6:.2f}M trainable of {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M | "
               f"device {device} x {world}", file=sys.stderr)
     metrics_file = open(out / "metrics.jsonl", "a" if resume else "w") if is_main else None
@@ -577,7 +579,7 @@ def train(argv=None) -> dict:
               f"imitation loss {last['imitation_loss']:.3f}, L1 {last['l1_loss']:.4f}\n"
               f"checkpoint {ckpt}\ncurves {out / 'curves.png'}", file=sys.stderr)
         if cfg.eval_trials:
-            summary.update(closed_loop(ckpt, [cfg.each] if cfg.each else sorted(suites), cfg, device, out))
+            summary.update(closed_loop(ckpt, sorted(target_suites(cfg, suites)), cfg, device, out))
     if world > 1:
         torch.distributed.destroy_process_group()
     return summary

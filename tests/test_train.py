@@ -186,6 +186,7 @@ def test_a_frozen_tower_stays_as_stage_0_left_it(toy, tmp_path):
     one = weights(run(toy, tmp_path / "one", "--vision-steps", "5", "--max-steps", "1"))
     three = weights(run(toy, tmp_path / "three", "--vision-steps", "5", "--max-steps", "3"))
     free = weights(run(toy, tmp_path / "free", "--vision-steps", "5", "--max-steps", "3", "--no-freeze-vision"))
+    torch.manual_seed(train.TrainConfig.seed)  # the run's initial weights (train.build_model)
     fresh = mv.MetaVLA(mv.MetaVLAConfig.tiny()).state_dict()
     tower = [k for k in one if k.startswith("towers.")]
     assert tower and all(torch.equal(one[k], three[k]) for k in tower)
