@@ -151,17 +151,27 @@ class MetaVLAConfig:
         return self.towers[0].n_patches
 
     @classmethod
-    def tiny(cls, **overrides) -> MetaVLAConfig:
-        """A CPU-sized model for the toy world: 64 px images, 16 patches, width 128, byte-level text (~1.2M parameters)."""
+    def tiny(cls, text_vocab: int | None = None, **overrides) -> MetaVLAConfig:
+        """A CPU-sized model for the toy world: 64 px images, 16 patches, width 128 (~1.2M parameters).
+
+        Text: byte-level by default (no tokenizer file; the unit tests' models). `text_vocab` = the size of a
+        small SentencePiece model instead (the tiny run's, trained on its instructions by `train.py`): its
+        prompts are 36 tokens rather than 115 bytes, which makes a training step 2.6x cheaper (measured on the
+        toy suites, batch 32, 2 CPU cores: 63 ms against 164 ms). The 256 action ids follow the text ids, as
+        the byte tokenizer's do, so no text piece is overwritten; one more id pads.
+        """
         # 64 px toy images in 16 px patches: 16 patches keep a training step near 0.2 s on one CPU core.
         tower = ViTConfig(image_size=64, patch_size=16, dim=128, depth=2, heads=4, mlp_dim=512,
                           class_token=False, feature_layer=-1, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
-        # Byte tokenizer: 3 specials + 256 bytes + 256 action ids = 515 ids, padded to a multiple of 64.
+        if text_vocab is None:  # 3 specials + 256 bytes + 256 action ids = 515 ids
+            text = dict(tokenizer="byte", base_vocab=ByteTokenizer.vocab_size, bos_id=ByteTokenizer.bos_id,
+                        eos_id=ByteTokenizer.eos_id, pad_id=ByteTokenizer.pad_id)
+        else:  # Llama-2's special ids (train_sentencepiece)
+            text = dict(tokenizer="sentencepiece", base_vocab=text_vocab + 256, bos_id=1, eos_id=2, pad_id=text_vocab + 256)
+        rows = -(-(text["base_vocab"] + 1) // 64) * 64  # embedding rows padded to a multiple of 64, as OpenVLA pads
         # 8 heads of 16 rather than 4 of 32: a slightly lower L1 in a 500-step toy_goal probe (0.20 vs 0.23), one seed.
-        llm = LlamaConfig(vocab_size=576, hidden=128, layers=3, heads=8, kv_heads=4, intermediate=256, rms_eps=1e-5)
-        base = dict(towers=(tower,), llm=llm, tokenizer="byte", base_vocab=ByteTokenizer.vocab_size,
-                    bos_id=ByteTokenizer.bos_id, eos_id=ByteTokenizer.eos_id, pad_id=ByteTokenizer.pad_id,
-                    center_crop=True, mar_hidden=64, mar_latent=32, mar_heads=4)
+        llm = LlamaConfig(vocab_size=rows, hidden=128, layers=3, heads=8, kv_heads=4, intermediate=256, rms_eps=1e-5)
+        base = dict(towers=(tower,), llm=llm, **text, center_crop=True, mar_hidden=64, mar_latent=32, mar_heads=4)
         return cls(**{**base, **overrides})
 
     @classmethod
@@ -206,34 +216,58 @@ class ByteTokenizer:
 
 
 class SentencePieceTokenizer:
-    """The Llama-2 tokenizer (`tokenizer.model`). Token 29871 is its lone "▁" (space) piece."""
+    """A SentencePiece model: the Llama-2 tokenizer (`tokenizer.model`, whose lone "▁" space piece is
+    token 29871) or a small one from `train_sentencepiece`. `model` is a file path or the model's bytes."""
 
-    def __init__(self, path):
+    def __init__(self, model):
         try:
             import sentencepiece
         except ImportError as e:
             raise ImportError("reading tokenizer.model needs sentencepiece: pip install sentencepiece") from e
-        self.path = Path(path)
-        self.sp = sentencepiece.SentencePieceProcessor(model_file=str(path))
+        self.model_proto = model if isinstance(model, bytes) else Path(model).read_bytes()  # saved with checkpoints
+        self.sp = sentencepiece.SentencePieceProcessor(model_proto=self.model_proto)
         self.bos_id, self.eos_id = self.sp.bos_id(), self.sp.eos_id()
         self.space_id = self.sp.piece_to_id("\u2581")  # 29871 in Llama-2
+        self.vocab_size = self.sp.get_piece_size()
 
     def encode(self, text: str) -> list[int]:
         return self.sp.encode(text)
 
     def decode(self, ids) -> str:
-        return self.sp.decode([int(i) for i in ids if i < self.sp.get_piece_size()])
+        return self.sp.decode([int(i) for i in ids if i < self.vocab_size])
 
 
-def prompt_ids(tokenizer, instruction: str) -> list[int]:
+def train_sentencepiece(lines, vocab_size: int) -> bytes:
+    """A BPE model with Llama-2's trainer settings (byte fallback, so any text encodes; identity normaliser;
+    dummy prefix; split digits; <unk> 0, <s> 1, </s> 2, no pad piece) on `lines` -> the model's bytes.
+    `hard_vocab_limit=False`: a small corpus stops the trainer before `vocab_size` pieces. Deterministic."""
+    import io
+
+    import sentencepiece as spm
+
+    buf = io.BytesIO()
+    spm.SentencePieceTrainer.train(
+        sentence_iterator=iter(lines), model_writer=buf, model_type="bpe", vocab_size=vocab_size,
+        hard_vocab_limit=False, byte_fallback=True, split_digits=True, normalization_rule_name="identity",
+        add_dummy_prefix=True, remove_extra_whitespaces=False, allow_whitespace_only_pieces=True,
+        character_coverage=1.0, unk_id=0, bos_id=1, eos_id=2, pad_id=-1, num_threads=1, seed_sentencepiece_size=100000,
+        minloglevel=2)
+    return buf.getvalue()
+
+
+PROMPT = "In: What action should the robot take to {}?\nOut:"  # OpenVLA's prompt (REFERENCE s.2)
+
+
+def prompt_ids(tokenizer, instruction: str, template: str = PROMPT) -> list[int]:
     """[BOS] + "In: What action should the robot take to {instruction}?\\nOut: " as ids (REFERENCE s.2).
 
     OpenVLA trains on the text "...\\nOut: " + action tokens; SentencePiece turns that trailing space into
     the lone-space token 29871 in front of the action ids. At inference OpenVLA's prompt ends at "Out:"
     and `predict_action` appends 29871 so that inference sees exactly the training prefix; we build the
-    ids the same way for both. The byte tokenizer simply keeps the space byte.
+    ids the same way for both. The byte tokenizer simply keeps the space byte. (`template`: another
+    question in the same form, e.g. the tiny run's grounding stage.)
     """
-    text = f"In: What action should the robot take to {instruction.lower()}?\nOut:"
+    text = template.format(instruction.lower())
     if tokenizer.space_id is None:
         return [tokenizer.bos_id] + tokenizer.encode(text + " ")
     return [tokenizer.bos_id] + tokenizer.encode(text) + [tokenizer.space_id]
@@ -620,6 +654,10 @@ class VLAOutput:
     x_T: torch.Tensor | None = None  # (B, C) hidden state at the position predicting the first action token
 
 
+# MetaVLA.ordinal_action_rows: 4 frequencies, rows of norm 1 (the default Linear rows here: about 0.6).
+ORDINAL_FREQUENCIES, ORDINAL_SCALE = 4, 0.5
+
+
 class MetaVLA(nn.Module):
     def __init__(self, config: MetaVLAConfig, tokenizer=None):
         super().__init__()
@@ -675,6 +713,30 @@ class MetaVLA(nn.Module):
         self.mar_head = nn.Linear(self.mar.out_dim, c.llm.vocab_size, bias=False)
         nn.init.zeros_(self.mar_head.weight)
 
+    @torch.no_grad()
+    def ordinal_action_rows(self, scale: float = ORDINAL_SCALE, seed: int = 0) -> MetaVLA:
+        """Give the 256 action ids' rows of the LM head and of the input embedding an ordinal code, for a
+        decoder trained from scratch (the tiny run; OpenVLA's rows come from Llama-2's last 256 pieces):
+
+            row(v) = scale * sum_j [cos(w_j v) u_j + sin(w_j v) u'_j],   w_j = (pi / 2) 2^j,  j < 4,
+
+        v the bin's centre in [-1, 1], u_j, u'_j fixed random orthonormal directions (C,). A hidden state
+        h = a row(v*) then scores bin b with a scale^2 sum_j cos(w_j (v_b - v*)): highest at the bin of v*,
+        lower the farther a bin lies from it. With random rows, a decoder must learn from data alone that
+        bin 130 lies between bins 129 and 131, for each of the 256 bins; it learnt slowly (README, issue 5).
+        """
+        at, C = self.action_tokenizer, self.config.llm.hidden
+        generator = torch.Generator().manual_seed(seed)
+        basis, _ = torch.linalg.qr(torch.randn(C, 2 * ORDINAL_FREQUENCIES, generator=generator))  # (C, 2J)
+        ids = torch.arange(at.begin_id + 1, self.config.base_vocab)  # (256,) the action ids
+        v = torch.as_tensor(at.decode(ids.numpy()), dtype=torch.float32)  # (256,) their bins' centres
+        w = torch.pi / 2 * 2.0 ** torch.arange(ORDINAL_FREQUENCIES)  # (J,)
+        code = torch.cat([torch.cos(v[:, None] * w), torch.sin(v[:, None] * w)], dim=1)  # (256, 2J)
+        rows = scale * code @ basis.T  # (256, C), each of norm scale * sqrt(J)
+        for table in (self.llm.lm_head.weight, self.llm.embed_tokens.weight):
+            table[ids] = rows.to(table)
+        return self
+
     def enable_mar(self, stochastic: bool = False, **sizes) -> MetaVLA:
         """Add MAR and the widened LM head to a backbone (e.g. converted OpenVLA weights)."""
         if self.mar is not None:
@@ -698,7 +760,7 @@ class MetaVLA(nn.Module):
         w = self.llm.lm_head.weight
         return px.to(device=w.device, dtype=w.dtype)
 
-    def tokenize(self, instructions, actions=None, action_mask=None):
+    def tokenize(self, instructions, actions=None, action_mask=None, template: str = PROMPT):
         """Prompts (+ normalised actions, + EOS) -> input_ids, attention_mask, labels (B, T), right-padded.
 
         Labels cover exactly the action tokens and EOS (REFERENCE s.2); `action_mask` (B, A) marks the
@@ -706,7 +768,7 @@ class MetaVLA(nn.Module):
         """
         rows, label_rows = [], []
         for i, instruction in enumerate(instructions):
-            ids = prompt_ids(self.tokenizer, instruction)
+            ids = prompt_ids(self.tokenizer, instruction, template)
             if actions is None:
                 rows.append(ids)
                 continue
@@ -886,7 +948,7 @@ class MetaVLA(nn.Module):
                 x_C, y_C, y_mask = self.context
                 loading.save_tensors({"x_C": x_C, "y_C": y_C, "y_mask": y_mask}, tmp / "context_memory.safetensors")
             if isinstance(self.tokenizer, SentencePieceTokenizer):
-                (tmp / "tokenizer.model").write_bytes(self.tokenizer.path.read_bytes())
+                (tmp / "tokenizer.model").write_bytes(self.tokenizer.model_proto)
             for name, write_file in (extra_files or {}).items():
                 write_file(tmp / name)
         loading.atomic_directory(path, write)

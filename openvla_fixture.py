@@ -53,6 +53,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import metavla  # train_sentencepiece: Llama-2's trainer settings, shared with the tiny run's tokenizer
+
 # ------------------------------------------------------------------------------------------------------
 # Facts of openvla/openvla-7b (names with their source)
 # ------------------------------------------------------------------------------------------------------
@@ -316,10 +318,6 @@ def train_sentencepiece(vocab_size: int = 1000, seed: int = 0) -> bytes:
     32000 pieces cannot be learnt from a few thousand sentences; `hard_vocab_limit=False` lets the trainer
     stop at what the corpus supports (841 pieces). Ids 0..258 match Llama-2 exactly.
     """
-    import io
-
-    import sentencepiece as spm
-
     rng = random.Random(seed)
     w = LIBERO_WORDS
     lines = []
@@ -329,14 +327,7 @@ def train_sentencepiece(vocab_size: int = 1000, seed: int = 0) -> bytes:
         instruction = verb.format(a, b)
         lines += [PROMPT.format(instruction).split("\n")[0], "Out: " + " ".join(rng.choice("0123456789") for _ in range(3)),
                   instruction.capitalize() + ". The gripper closes, then the arm moves up."]
-    buf = io.BytesIO()
-    spm.SentencePieceTrainer.train(
-        sentence_iterator=iter(lines), model_writer=buf, model_type="bpe", vocab_size=vocab_size,
-        hard_vocab_limit=False, byte_fallback=True, split_digits=True, normalization_rule_name="identity",
-        add_dummy_prefix=True, remove_extra_whitespaces=False, allow_whitespace_only_pieces=True,
-        character_coverage=1.0, unk_id=0, bos_id=1, eos_id=2, pad_id=-1, num_threads=1, seed_sentencepiece_size=100000,
-        minloglevel=2)
-    return buf.getvalue()
+    return metavla.train_sentencepiece(lines, vocab_size)
 
 
 # ------------------------------------------------------------------------------------------------------

@@ -213,6 +213,25 @@ def test_metrics_on_a_hand_built_example():
     assert ce.item() == pytest.approx(want.item(), rel=1e-5)
 
 
+def test_ordinal_action_rows_score_nearby_bins_higher():
+    """MetaVLA.ordinal_action_rows: a hidden state along one bin's row scores the bins by their distance from
+    it, in both tables, and leaves the text rows alone."""
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny())
+    before = model.llm.lm_head.weight.detach().clone()
+    model.ordinal_action_rows()
+    at, ids = model.action_tokenizer, torch.arange(model.action_tokenizer.begin_id + 1, model.config.base_vocab)
+    centres = torch.as_tensor(at.decode(ids.numpy()))
+    for table in (model.llm.lm_head.weight, model.llm.embed_tokens.weight):
+        rows = table.detach()[ids]
+        for b in (3, 100, 200):
+            scores = rows @ rows[b]
+            distance = (centres - centres[b]).abs()
+            near, far = scores[distance < 0.05], scores[distance > 0.3]
+            assert scores.argmax() == b or torch.isclose(scores.max(), scores[b])
+            assert near.min() > far.max()
+    assert torch.equal(model.llm.lm_head.weight.detach()[:ids[0]], before[:ids[0]])
+
+
 def test_mar_hook_is_zero_at_initialisation(tiny):
     config = mv.MetaVLAConfig.tiny(mar=True)
     torch.manual_seed(0)
