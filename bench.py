@@ -652,8 +652,8 @@ def train_step_fn(model: mv.MetaVLA, batch: int, seed: int = 0):
 
 
 def train_py_throughput(sizes: Sizes, hw: dict) -> dict:
-    """`python train.py --tiny --max-steps N --vision-steps 0 --eval-trials 0` (the VLA loop, without
-    stage 0's tower pre-training), with torch's default threads against one
+    """`python train.py --tiny --max-steps N --vision-steps 0 --ground-steps 0 --eval-trials 0` (the VLA loop,
+    without stages 0 and 1), with torch's default threads against one
     thread, when its toy demos are already made (train.py makes them in ./toy_data on first use, which
     takes minutes: not a benchmark's job). samples/s = steps x batch / the loop's seconds."""
     name = "train_throughput/train.py --tiny"
@@ -666,7 +666,7 @@ def train_py_throughput(sizes: Sizes, hw: dict) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-train-") as d:
         for key, env in (("default", None), ("one thread", ONE_THREAD)):
             cmd = [sys.executable, str(ROOT / "train.py"), "--tiny", "--max-steps", str(sizes.train_py_steps),
-                   "--vision-steps", "0", "--eval-trials", "0", "--out", str(Path(d) / key.replace(" ", "_")), "--json"]
+                   "--vision-steps", "0", "--ground-steps", "0", "--eval-trials", "0", "--out", str(Path(d) / key.replace(" ", "_")), "--json"]
             _, summary = run_json(cmd, ROOT, env)
             rates[key] = summary["steps"] * batch / summary["seconds"]
     return row(name, rates["default"], rates["one thread"], "samples/s", rates["default"] / rates["one thread"],

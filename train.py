@@ -74,6 +74,7 @@ class TrainConfig:
     vision_steps: int = 0  # stage 0, toy world only: pre-train the tower on the demos' states (0 = none)
     vision_batch_size: int = 64
     freeze_vision: bool = False  # keep the vision tower(s) fixed while the VLA trains
+    ground_steps: int = 0  # stage 1, toy world only: grounding questions for the decoder ("where is ...?")
     filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (REFERENCE s.5)
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
@@ -86,8 +87,8 @@ class TrainConfig:
             raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
         if self.K < 1 or self.b_C < 1 or self.batch_size < 1 or self.vision_batch_size < 1:
             raise ValueError("--K, --b-C, --batch-size and --vision-batch-size must be positive")
-        if self.vision_steps < 0:
-            raise ValueError(f"--vision-steps must be 0 or more, got {self.vision_steps}")
+        if self.vision_steps < 0 or self.ground_steps < 0:
+            raise ValueError(f"--vision-steps and --ground-steps must be 0 or more, got {self.vision_steps}, {self.ground_steps}")
         if not 0.0 < self.context_fraction < 1.0:
             raise ValueError(f"--context-fraction must be in (0, 1), got {self.context_fraction}")
         data.aux_tasks(self.aux)  # raises on an unknown --aux setting
@@ -147,8 +148,10 @@ def _add_flag(p, name, type_name, default):
 # The tiny run's tower is pre-trained (stage 0) and then frozen. No image augmentation: the frozen tower reports
 # absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
 # zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA).
+TINY_TEXT_VOCAB = 512  # 3 specials + 256 bytes + 253 merges: every word of the toy instructions is one piece (480 suffice)
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=1500, batch_size=32, lr=1e-3, K=200, b_C=16,
-                     log_every=25, eval_trials=5, vision_steps=1500, freeze_vision=True, image_aug=False)
+                     log_every=25, eval_trials=5, vision_steps=1500, freeze_vision=True, image_aug=False,
+                     ground_steps=1500)
 
 
 def parse_args(argv=None):
@@ -242,12 +245,28 @@ def statistics(suites: dict, aux: dict) -> dict:
 # Model
 
 
-def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device) -> mv.MetaVLA:
+def text_tokenizer(suites: dict, aux: dict) -> mv.SentencePieceTokenizer:
+    """The tiny model's tokenizer: SentencePiece (Llama-2's settings) trained on the prompts of the run's own
+    instructions, which come out as whole-word pieces; other text still encodes, through byte fallback.
+
+    DESIGN.md has the tiny model read bytes. That makes a toy prompt 115 tokens, against 36 here, and a
+    training step 2.6x dearer (MetaVLAConfig.tiny), so a run of the same length sees 2.6x fewer samples."""
+    instructions = {e.instruction.lower() for ds in [*suites.values(), *aux.values()] for e in ds.episodes}
+    prompts = [mv.PROMPT.format(text) for text in sorted(instructions)]
+    if any(name in toy_world.SUITES for name in suites):  # and stage 1's questions (pretrain_grounding)
+        prompts += [GROUND_PROMPT.format(phrase) for phrase in toy_world.all_phrases()]
+    lines = [line for prompt in prompts for line in prompt.split("\n")]
+    return mv.SentencePieceTokenizer(mv.train_sentencepiece(lines, TINY_TEXT_VOCAB))
+
+
+def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer=None) -> mv.MetaVLA:
+    """--init's checkpoint, or (--tiny) a fresh tiny model reading text with `tokenizer` (text_tokenizer)."""
     if cfg.init:
         model = mv.MetaVLA.from_pretrained(cfg.init, dtype=torch.float32, device=device, **overrides)
     elif tiny:
         torch.manual_seed(cfg.seed)
-        model = mv.MetaVLA(mv.MetaVLAConfig.tiny(**overrides)).to(device)
+        model = mv.MetaVLA(mv.MetaVLAConfig.tiny(text_vocab=tokenizer.vocab_size, **overrides), tokenizer)
+        model = model.ordinal_action_rows().to(device)  # a decoder from scratch: the bins' order given at init
     else:
         raise TrainError("no model: pass --init DIR (e.g. the openvla-7b checkpoint) or use --tiny")
     if cfg.uses_mar and model.mar is None:
@@ -300,14 +319,14 @@ def refresh_context(model: mv.MetaVLA, bank, chunk: int = 64) -> dict:
 XY_WEIGHT = 10.0  # the position L1 (table units; 0.02 is 1.3 px) next to the BCE and CE terms (nats)
 
 
-def vision_samples(suites: dict) -> tuple:
+def vision_samples(suites: dict, flag: str = "--vision-steps") -> tuple:
     """Every frame of the toy suites as (dataset, index, world of its task, stored state), and the set of
-    object kinds their scenes hold."""
+    object kinds their scenes hold. `flag`: the stage that asks, named when a suite is not a toy one."""
     samples, worlds, kinds = [], {}, set()
     for name, ds in suites.items():
         if name not in toy_world.SUITES or name == toy_world.TOY_AUX:
-            raise TrainError(f"--vision-steps: {name} is not a toy target suite; stage 0 learns from toy-world states "
-                             "(real towers come pre-trained: use --vision-steps 0)")
+            raise TrainError(f"{flag}: {name} is not a toy target suite; stages 0 and 1 learn from toy-world states "
+                             f"(real models come pre-trained: use --vision-steps 0 --ground-steps 0)")
         tasks = {t.name: t for t in toy_world.SUITES[name]}
         first = 0
         for episode in ds.episodes:
@@ -368,6 +387,52 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
     _, gripper_px, object_px = np.mean(window, axis=0)
     return {"vision_steps": cfg.vision_steps, "vision_seconds": round(time.time() - t0, 1),
             "vision_gripper_px": round(float(gripper_px), 2), "vision_object_px": round(float(object_px), 2)}
+
+
+GROUND_PROMPT = "In: Where is {}?\nOut:"  # stage 1's question, in the form of OpenVLA's prompt (metavla.PROMPT)
+
+
+def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: bool) -> dict:
+    """Stage 1: `cfg.ground_steps` AdamW steps (the VLA's --lr and batch size) teaching the decoder to answer
+    "In: Where is {phrase}?\nOut: " with the thing's table position x, y as two action tokens and EOS, on random
+    frames of the target suites (toy_world.referring_phrases: the gripper, the objects, the spatial suite's
+    phrases). -> the last 50 steps' mean position error, in frame pixels.
+
+    The stand-in for the grounding data (RefCOCO boxes answered as text) in the VLM that OpenVLA starts from.
+    An action label tells where the target is only near it: farther away dx, dy saturate at +-1 and carry
+    just the direction. An answer here is the position itself, at every frame."""
+    from tqdm import tqdm
+
+    samples, _ = vision_samples(suites, "--ground-steps")
+    frame = next(iter(suites.values())).image_shape[0]
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    generator = torch.Generator().manual_seed(cfg.seed + 1)
+    no_context = None if model.mar is None else torch.zeros(cfg.batch_size, model.mar.out_dim, device=model.llm.lm_head.weight.device)
+    t0, window = time.time(), collections.deque(maxlen=50)
+    bar = tqdm(range(cfg.ground_steps), desc="stage 1: grounding", disable=not show, dynamic_ncols=True)
+    for step in bar:
+        picks = torch.randint(len(samples), (cfg.batch_size,), generator=generator).tolist()
+        choice = torch.rand(cfg.batch_size, generator=generator).tolist()
+        images, questions, answers = [], [], []
+        for i, u in zip(picks, choice):
+            ds, index, world, state = samples[i]
+            world.set_state(state)
+            phrase, xy = (things := toy_world.referring_phrases(world))[int(u * len(things))]
+            images.append(ds.load([index])[0][0])
+            questions.append(phrase)
+            answers.append(2 * np.asarray(xy) - 1)  # table [0, 1] -> the bins' [-1, 1]
+        ids, mask, labels = model.tokenize(questions, np.stack(answers), template=GROUND_PROMPT)
+        out = model(model.preprocess(np.stack(images)), ids, mask, labels, mar_vector=no_context)  # no context yet
+        out.loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        window.append(out.l1_loss.item() / 2 * frame)  # mean |error| of x, y in [-1, 1] -> table units -> px
+        if (step + 1) % 25 == 0:
+            bar.set_postfix(loss=f"{out.loss.item():.3f}", px=f"{np.mean(window):.2f}")
+    bar.close()
+    return {"ground_steps": cfg.ground_steps, "ground_seconds": round(time.time() - t0, 1),
+            "ground_px": round(float(np.mean(window)), 2)}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -487,7 +552,11 @@ def train(argv=None) -> dict:
     if world > 1 and rank == 0:
         torch.distributed.barrier()
     target_bank, context_bank = make_banks(cfg, suites, aux, rank, world)
-    model = build_model(cfg, tiny, overrides, device)  # same seed, so every rank starts from the same weights
+    tokenizer = None
+    if tiny and not cfg.init:  # a resumed run reads the text as its checkpoint does
+        stored = Path(args.resume or "") / "checkpoint" / "tokenizer.model"
+        tokenizer = mv.SentencePieceTokenizer(stored) if resume else text_tokenizer(suites, aux)
+    model = build_model(cfg, tiny, overrides, device, tokenizer)  # same seed, so every rank starts from the same weights
     model.dataset_statistics = statistics(suites, aux)
     vision = {}
     if cfg.vision_steps and not resume:  # a resumed run reads the pre-trained tower from its checkpoint
@@ -498,6 +567,11 @@ def train(argv=None) -> dict:
                   "(mean error per axis)", file=sys.stderr)
     if cfg.freeze_vision:
         model.towers.requires_grad_(False)
+    if cfg.ground_steps and not resume:
+        vision.update(pretrain_grounding(model, target_suites(cfg, suites), cfg, show=rank == 0))
+        if rank == 0:
+            print(f"stage 1: {cfg.ground_steps} grounding steps in {vision['ground_seconds']:.0f} s; the decoder answers "
+                  f"'where is ...?' within {vision['ground_px']} px (mean error per axis)", file=sys.stderr)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation

@@ -8,18 +8,20 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 import data
 import loading
 import metavla as mv
+import toy_world
 import train
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--tiny", "--batch-size", "4", "--K", "2", "--b-C", "2", "--eval-trials", "0", "--log-every", "1",
         "--context-fraction", "0.5",  # 2 demos per task: one target, one context
-        "--vision-steps", "2", "--vision-batch-size", "4"]
+        "--vision-steps", "2", "--vision-batch-size", "4", "--ground-steps", "2"]
 
 
 @pytest.fixture(scope="module")
@@ -85,8 +87,8 @@ def test_resume_ends_with_the_weights_of_an_uninterrupted_run(toy, tmp_path):
 
 def test_lora_trains_only_adapters_and_mar(toy, tmp_path):
     ckpt = run(toy, tmp_path, "--recipe", "metavla", "--lora-rank", "4", "--max-steps", "2", "--lr", "1e-2")
-    cfg = train.TrainConfig(recipe="metavla", lora_rank=4, seed=7)
-    start = train.build_model(cfg, True, {}, "cpu").state_dict()
+    cfg = train.TrainConfig(recipe="metavla", lora_rank=4, seed=7, data=str(toy))
+    start = train.build_model(cfg, True, {}, "cpu", train.text_tokenizer(*train.load_suites(cfg, tiny=True))).state_dict()
     end = weights(ckpt)
     assert start.keys() == end.keys()
     changed = {k for k in start if not torch.equal(start[k], end[k])}
@@ -182,6 +184,47 @@ def test_stage_0_learns_where_things_are(toy):
     assert errors[1]["vision_object_px"] < 0.5 * errors[0]["vision_object_px"]
 
 
+def test_stage_1_learns_to_answer_where_things_are(toy):
+    """The decoder's grounding questions: its answers' position errors fall well below a fresh decoder's."""
+    cfg = train.TrainConfig(data=str(toy), batch_size=16, lr=1e-3, recipe="sft")
+    suites, aux = train.load_suites(cfg, tiny=True)
+    tokenizer = train.text_tokenizer(suites, aux)
+    errors = []
+    for steps in (1, 300):
+        model = train.build_model(cfg, True, {}, "cpu", tokenizer)
+        errors.append(train.pretrain_grounding(model, suites, dataclasses.replace(cfg, ground_steps=steps), show=False))
+    assert errors[1]["ground_px"] < 0.5 * errors[0]["ground_px"]
+
+
+def test_grounding_questions_name_what_the_frame_shows():
+    """toy_world.referring_phrases: the gripper, the objects alone of their kind, and a spatial task's two bowls
+    by its phrases, each with its position in the scene (the named bowl is object 0)."""
+    task = data.toy_benchmark("toy_spatial").get_task(4)  # "the bowl nearest the plate"
+    world = toy_world.ToyWorld(task)
+    world.set_state(toy_world.sample_state(task, np.random.default_rng(0)))
+    phrases = dict((p, tuple(xy)) for p, xy in toy_world.referring_phrases(world))
+    assert set(phrases) == {"the gripper", "the plate", "the bowl nearest the plate", "the bowl farthest from the plate"}
+    plate = np.array(phrases["the plate"])
+    near, far = (np.hypot(*(np.array(phrases[p]) - plate)) for p in ("the bowl nearest the plate", "the bowl farthest from the plate"))
+    assert near < far and phrases["the gripper"] == tuple(world.arm[0])
+    assert set(p for p, _ in toy_world.referring_phrases(world)) <= set(toy_world.all_phrases())
+
+
+def test_the_tiny_run_reads_text_in_word_pieces(toy, tmp_path):
+    """train.text_tokenizer: the toy prompts come out as whole words; the checkpoint carries the tokenizer,
+    and a resumed run reads text as the checkpoint does."""
+    ckpt = run(toy, tmp_path, "--max-steps", "1")
+    model = mv.MetaVLA.from_pretrained(ckpt)
+    assert model.config.tokenizer == "sentencepiece" and model.config.base_vocab == model.tokenizer.vocab_size + 256
+    ids = mv.prompt_ids(model.tokenizer, "put the left bowl on the plate")
+    pieces = [model.tokenizer.sp.id_to_piece(i) for i in ids[1:]]
+    assert pieces[9:15] == ["\u2581put", "\u2581the", "\u2581left", "\u2581bowl", "\u2581on", "\u2581the"]
+    assert len(ids) < 30 and model.tokenizer.decode(ids[1:-1]).endswith("put the left bowl on the plate?\nOut:")
+    assert train.main(["--resume", str(tmp_path), "--max-steps", "2"]) == 0
+    again = mv.MetaVLA.from_pretrained(ckpt)
+    assert again.tokenizer.model_proto == model.tokenizer.model_proto
+
+
 def test_a_frozen_tower_stays_as_stage_0_left_it(toy, tmp_path):
     one = weights(run(toy, tmp_path / "one", "--vision-steps", "5", "--max-steps", "1"))
     three = weights(run(toy, tmp_path / "three", "--vision-steps", "5", "--max-steps", "3"))
@@ -195,15 +238,16 @@ def test_a_frozen_tower_stays_as_stage_0_left_it(toy, tmp_path):
     assert not torch.equal(one["llm.lm_head.weight"], three["llm.lm_head.weight"])
 
 
-def test_stage_0_needs_toy_suites(toy, tmp_path, capsys):
+def test_stages_0_and_1_need_toy_suites(toy, tmp_path, capsys):
     (tmp_path / "libero").mkdir()
     (tmp_path / "libero" / "libero_goal").symlink_to(toy / "toy_goal")
-    assert train.main(FAST + ["--data", str(tmp_path / "libero"), "--out", str(tmp_path / "run")]) == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and "--vision-steps: libero_goal is not a toy target suite" in lines[0]
-    assert "--vision-steps 0" in lines[0]
-    assert train.main(FAST + ["--data", str(tmp_path / "libero"), "--out", str(tmp_path / "run"),
-                              "--vision-steps", "0", "--max-steps", "1"]) == 0
+    libero = FAST + ["--data", str(tmp_path / "libero"), "--out", str(tmp_path / "run")]
+    for flags, flag in (([], "--vision-steps"), (["--vision-steps", "0"], "--ground-steps")):
+        assert train.main(libero + flags) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and f"{flag}: libero_goal is not a toy target suite" in lines[0]
+        assert "--vision-steps 0 --ground-steps 0" in lines[0]
+    assert train.main(libero + ["--vision-steps", "0", "--ground-steps", "0", "--max-steps", "1"]) == 0
 
 
 def test_real_auxiliary_data_directory_joins_the_context_bank(toy, tmp_path):
