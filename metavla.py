@@ -155,10 +155,10 @@ class MetaVLAConfig:
         """A CPU-sized model for the toy world: 64 px images, 16 patches, width 128 (~1.2M parameters).
 
         Text: byte-level by default (no tokenizer file; the unit tests' models). `text_vocab` = the size of a
-        small SentencePiece model instead (the tiny run's, trained on its instructions by `train.py`): its
-        prompts are 36 tokens rather than 115 bytes, which makes a training step 2.6x cheaper (measured on the
-        toy suites, batch 32, 2 CPU cores: 63 ms against 164 ms). The 256 action ids follow the text ids, as
-        the byte tokenizer's do, so no text piece is overwritten; one more id pads.
+        small SentencePiece model instead (the tiny run's, trained on its instructions by `train.py`): a toy
+        prompt is about 25 pieces rather than 90 bytes, and a training step 2.4x cheaper (measured on the toy
+        suites, recipe sft, batch 32, frozen tower, 2 CPU cores: 85 ms against 208 ms). The 256 action ids
+        follow the text ids, as the byte tokenizer's do, so no text piece is overwritten; one more id pads.
         """
         # 64 px toy images in 16 px patches: 16 patches keep a training step near 0.2 s on one CPU core.
         tower = ViTConfig(image_size=64, patch_size=16, dim=128, depth=2, heads=4, mlp_dim=512,

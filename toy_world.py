@@ -162,9 +162,6 @@ class ToyTask:
     # Departure from LIBERO's predicates: placements that must NOT hold at success (the other bowl on the
     # plate, a distractor in the basket), so moving every candidate cannot stand in for reading the text.
     forbidden: tuple = ()
-    # Phrases naming objects whose kind is not alone in the scene: ((phrase, object index), ...), e.g. the two
-    # bowls of a spatial task. Grounding questions (referring_phrases) ask about them.
-    phrases: tuple = ()
 
     @property
     def action_dim(self) -> int:
@@ -353,23 +350,22 @@ AUX_SINGLE = (
 def _build_suites() -> dict:
     specs = {"toy_spatial": [], "toy_object": [], "toy_goal": [], "toy_long": []}
     for family, phrases in SPATIAL_FAMILIES:
-        specs["toy_spatial"] += [(f"put {p} on the plate", ((0, 0, 2),), _spatial_sampler(family, pick), ((0, 1, 2),),
-                                  ((p, 0), (phrases[1 - pick], 1)))
+        specs["toy_spatial"] += [(f"put {p} on the plate", ((0, 0, 2),), _spatial_sampler(family, pick), ((0, 1, 2),))
                                  for pick, p in enumerate(phrases)]
-    specs["toy_object"] = [(f"put the {n} in the basket", ((0, 1, 0),), _object_sampler(n), ((0, 2, 0), (0, 3, 0)), ())
+    specs["toy_object"] = [(f"put the {n} in the basket", ((0, 1, 0),), _object_sampler(n), ((0, 2, 0), (0, 3, 0)))
                            for n in OBJECT_POOL]
     g = {n: i for i, n in enumerate(GOAL_LAYOUT)}
-    specs["toy_goal"] = [(f"put the {a} {rel} the {b}", ((0, g[a], g[b]),), _goal_sample, (), ())
+    specs["toy_goal"] = [(f"put the {a} {rel} the {b}", ((0, g[a], g[b]),), _goal_sample, ())
                          for a, b, rel in GOAL_PAIRS]
-    specs["toy_long"] = [(text, tuple((0, o, d) for o, d in pairs), lambda rng, n=names: _scene(rng, *n), (), ())
+    specs["toy_long"] = [(text, tuple((0, o, d) for o, d in pairs), lambda rng, n=names: _scene(rng, *n), ())
                          for text, names, pairs in LONG_TASKS]
     suites = {}
     for suite, tasks in specs.items():
         # LIBERO-10 file names carry a scene prefix (KITCHEN_SCENE3_turn_on_...); the long suite mimics it
         prefix = "TOY_SCENE{}_" if suite == "toy_long" else ""
         suites[suite] = tuple(ToyTask(suite, i, prefix.format(i + 1) + text.replace(" ", "_"), text, subs, sample,
-                                      forbidden=forbidden, phrases=phrases)
-                              for i, (text, subs, sample, forbidden, phrases) in enumerate(tasks))
+                                      forbidden=forbidden)
+                              for i, (text, subs, sample, forbidden) in enumerate(tasks))
     aux = [ToyTask(TOY_AUX, i, name, text, ((0, 1, 0),),
                    _cabinet_sample if names is None else (lambda rng, n=names: _scene(rng, *n)), view="side")
            for i, (name, text, names) in enumerate(AUX_SINGLE)]
@@ -653,22 +649,6 @@ def patch_targets(world: ToyWorld, frame: int, crop: int, grid: int):
     return present, xy_out, look
 
 
-def referring_phrases(world: ToyWorld) -> list:
-    """What the grounding stage may ask about in this scene (train.pretrain_grounding): [(phrase, xy (2,))] for
-    the gripper, each object whose kind is alone in the scene ("the red box") and the task's phrases for the
-    others ("the bowl nearest the plate"). A held object is where the gripper is."""
-    names = [KINDS[int(k)].name for k in world.kinds]
-    out = [("the gripper", world.arm[0])] if world.task.n_arms == 1 else []
-    out += [(f"the {name}", world.pos[j]) for j, name in enumerate(names) if names.count(name) == 1]
-    return out + [(phrase, world.pos[j]) for phrase, j in world.task.phrases]
-
-
-def all_phrases() -> list[str]:
-    """Every phrase referring_phrases can return, in any scene (for a tokenizer's corpus)."""
-    tasks = [t for suite in SUITES.values() for t in suite]
-    return ["the gripper"] + [f"the {k.name}" for k in KINDS] + sorted({p for t in tasks for p, _ in t.phrases})
-
-
 # ----------------------------------------------------------------------------------------------------
 # 6. Environment (LIBERO's OffScreenRenderEnv subset), benchmark (LIBERO's API), scripted expert
 
@@ -782,7 +762,7 @@ class ToyExpert:
         w = getattr(env, "world", env)
         action = np.zeros(ACTION_DIM * w.n_arms)
         for k in range(w.n_arms):
-            target, grip = self._plan(w, k)
+            target, grip = self.plan(w, k)
             a = action[ACTION_DIM * k:ACTION_DIM * (k + 1)]
             a[:2] = EXPERT_GAIN * (target - w.arm[k]) / MAX_STEP
             a[6] = grip
@@ -798,7 +778,9 @@ class ToyExpert:
         return np.clip(out.ravel(), -1, 1).astype(np.float32)
 
     @staticmethod
-    def _plan(w: ToyWorld, k: int):  # -> (target xy (2,), gripper command)
+    def plan(w: ToyWorld, k: int):
+        """-> (where arm k heads next (2,), its gripper command): the next unfinished subtask's object, or the
+        destination of the object it holds. Stage 1 of the tiny run asks the decoder for the first (train.py)."""
         mine = [s for s in w.task.subtasks if s[0] == k]
         if w.held[k] >= 0:
             sub = next((s for s in mine if s[1] == w.held[k]), None)

@@ -145,13 +145,14 @@ def _add_flag(p, name, type_name, default):
         p.add_argument(flag, type=kind, default=None, help=f"(default {default})")
 
 
+TINY_TEXT_VOCAB = 512  # 3 specials + 256 bytes + 253 merges: every word of the toy instructions is one piece (480 suffice)
 # The tiny run's tower is pre-trained (stage 0) and then frozen. No image augmentation: the frozen tower reports
 # absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
-# zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA).
-TINY_TEXT_VOCAB = 512  # 3 specials + 256 bytes + 253 merges: every word of the toy instructions is one piece (480 suffice)
-TINY_DEFAULTS = dict(out="runs/tiny", max_steps=1500, batch_size=32, lr=1e-3, K=200, b_C=16,
-                     log_every=25, eval_trials=5, vision_steps=1500, freeze_vision=True, image_aug=False,
-                     ground_steps=1500)
+# zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). Stage 1 then teaches the
+# decoder where things are (pretrain_grounding).
+TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, K=200, b_C=16,
+                     log_every=25, eval_trials=5, vision_steps=1000, freeze_vision=True, image_aug=False,
+                     ground_steps=1000)
 
 
 def parse_args(argv=None):
@@ -249,12 +250,10 @@ def text_tokenizer(suites: dict, aux: dict) -> mv.SentencePieceTokenizer:
     """The tiny model's tokenizer: SentencePiece (Llama-2's settings) trained on the prompts of the run's own
     instructions, which come out as whole-word pieces; other text still encodes, through byte fallback.
 
-    DESIGN.md has the tiny model read bytes. That makes a toy prompt 115 tokens, against 36 here, and a
-    training step 2.6x dearer (MetaVLAConfig.tiny), so a run of the same length sees 2.6x fewer samples."""
+    DESIGN.md has the tiny model read bytes. That makes a toy prompt about 90 tokens, against 25 here, and a
+    training step 2.4x dearer (MetaVLAConfig.tiny): in the same minutes a run sees 2.4x fewer samples."""
     instructions = {e.instruction.lower() for ds in [*suites.values(), *aux.values()] for e in ds.episodes}
-    prompts = [mv.PROMPT.format(text) for text in sorted(instructions)]
-    if any(name in toy_world.SUITES for name in suites):  # and stage 1's questions (pretrain_grounding)
-        prompts += [GROUND_PROMPT.format(phrase) for phrase in toy_world.all_phrases()]
+    prompts = [template.format(text) for text in sorted(instructions) for template in (mv.PROMPT, GROUND_PROMPT)]
     lines = [line for prompt in prompts for line in prompt.split("\n")]
     return mv.SentencePieceTokenizer(mv.train_sentencepiece(lines, TINY_TEXT_VOCAB))
 
@@ -389,18 +388,20 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
             "vision_gripper_px": round(float(gripper_px), 2), "vision_object_px": round(float(object_px), 2)}
 
 
-GROUND_PROMPT = "In: Where is {}?\nOut:"  # stage 1's question, in the form of OpenVLA's prompt (metavla.PROMPT)
+GROUND_PROMPT = "In: Where should the gripper go to {}?\nOut:"  # stage 1's question, in OpenVLA's prompt form
 
 
 def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: bool) -> dict:
     """Stage 1: `cfg.ground_steps` AdamW steps (the VLA's --lr and batch size) teaching the decoder to answer
-    "In: Where is {phrase}?\nOut: " with the thing's table position x, y as two action tokens and EOS, on random
-    frames of the target suites (toy_world.referring_phrases: the gripper, the objects, the spatial suite's
-    phrases). -> the last 50 steps' mean position error, in frame pixels.
+    "In: Where should the gripper go to {instruction}?\nOut: " with a table position x, y as two action tokens
+    and EOS, on random frames of the target suites. The answer is where the scripted expert heads from that
+    frame (toy_world.ToyExpert.plan): the object to pick up, or the destination of the one held.
+    -> the last 50 steps' mean position error, in frame pixels.
 
-    The stand-in for the grounding data (RefCOCO boxes answered as text) in the VLM that OpenVLA starts from.
-    An action label tells where the target is only near it: farther away dx, dy saturate at +-1 and carry
-    just the direction. An answer here is the position itself, at every frame."""
+    Why: an action label says where the target is only near it; farther away dx, dy saturate at +-1 and carry
+    just the direction. This answer is the position itself, at every frame. The questions are of the kind
+    embodied chain-of-thought training adds to OpenVLA (Zawalski et al. 2024: the gripper's position and the
+    objects' boxes, as text); here they come before the VLA steps, from the states stored with the demos."""
     from tqdm import tqdm
 
     samples, _ = vision_samples(suites, "--ground-steps")
@@ -413,15 +414,15 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     bar = tqdm(range(cfg.ground_steps), desc="stage 1: grounding", disable=not show, dynamic_ncols=True)
     for step in bar:
         picks = torch.randint(len(samples), (cfg.batch_size,), generator=generator).tolist()
-        choice = torch.rand(cfg.batch_size, generator=generator).tolist()
         images, questions, answers = [], [], []
-        for i, u in zip(picks, choice):
+        for i in picks:
             ds, index, world, state = samples[i]
             world.set_state(state)
-            phrase, xy = (things := toy_world.referring_phrases(world))[int(u * len(things))]
-            images.append(ds.load([index])[0][0])
-            questions.append(phrase)
-            answers.append(2 * np.asarray(xy) - 1)  # table [0, 1] -> the bins' [-1, 1]
+            image, instruction, _, _ = ds.load([index])
+            target, _ = toy_world.ToyExpert.plan(world, 0)  # (2,) table units in [0, 1]
+            images.append(image[0])
+            questions.append(instruction[0])
+            answers.append(2 * target - 1)  # -> the bins' [-1, 1]
         ids, mask, labels = model.tokenize(questions, np.stack(answers), template=GROUND_PROMPT)
         out = model(model.preprocess(np.stack(images)), ids, mask, labels, mar_vector=no_context)  # no context yet
         out.loss.backward()
@@ -571,7 +572,7 @@ def train(argv=None) -> dict:
         vision.update(pretrain_grounding(model, target_suites(cfg, suites), cfg, show=rank == 0))
         if rank == 0:
             print(f"stage 1: {cfg.ground_steps} grounding steps in {vision['ground_seconds']:.0f} s; the decoder answers "
-                  f"'where is ...?' within {vision['ground_px']} px (mean error per axis)", file=sys.stderr)
+                  f"'where should the gripper go?' within {vision['ground_px']} px (mean error per axis)", file=sys.stderr)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation

@@ -196,18 +196,19 @@ def test_stage_1_learns_to_answer_where_things_are(toy):
     assert errors[1]["ground_px"] < 0.5 * errors[0]["ground_px"]
 
 
-def test_grounding_questions_name_what_the_frame_shows():
-    """toy_world.referring_phrases: the gripper, the objects alone of their kind, and a spatial task's two bowls
-    by its phrases, each with its position in the scene (the named bowl is object 0)."""
-    task = data.toy_benchmark("toy_spatial").get_task(4)  # "the bowl nearest the plate"
+def test_grounding_answers_are_where_the_expert_heads():
+    """toy_world.ToyExpert.plan, stage 1's answer: the object to pick while the gripper is empty, then the
+    destination of the object it holds; the expert's dx, dy point there."""
+    task = data.toy_benchmark("toy_object").get_task(0)  # put the red box (object 1) in the basket (object 0)
     world = toy_world.ToyWorld(task)
     world.set_state(toy_world.sample_state(task, np.random.default_rng(0)))
-    phrases = dict((p, tuple(xy)) for p, xy in toy_world.referring_phrases(world))
-    assert set(phrases) == {"the gripper", "the plate", "the bowl nearest the plate", "the bowl farthest from the plate"}
-    plate = np.array(phrases["the plate"])
-    near, far = (np.hypot(*(np.array(phrases[p]) - plate)) for p in ("the bowl nearest the plate", "the bowl farthest from the plate"))
-    assert near < far and phrases["the gripper"] == tuple(world.arm[0])
-    assert set(p for p, _ in toy_world.referring_phrases(world)) <= set(toy_world.all_phrases())
+    target, _ = toy_world.ToyExpert.plan(world, 0)
+    assert np.array_equal(target, world.pos[1])
+    action = toy_world.ToyExpert().act(world)
+    assert np.all(np.sign(action[:2]) == np.sign(np.round(world.pos[1] - world.arm[0], 3)))
+    world.arm[0], world.closed[0], world.held[0] = world.pos[1], True, 1
+    target, _ = toy_world.ToyExpert.plan(world, 0)
+    assert np.array_equal(target, world.pos[0])
 
 
 def test_the_tiny_run_reads_text_in_word_pieces(toy, tmp_path):
