@@ -74,7 +74,7 @@ class TrainConfig:
     vision_steps: int = 0  # stage 0, toy world only: pre-train the tower on the demos' states (0 = none)
     vision_batch_size: int = 64
     freeze_vision: bool = False  # keep the vision tower(s) fixed while the VLA trains
-    ground_steps: int = 0  # stage 1, toy world only: grounding questions for the decoder ("where is ...?")
+    ground_steps: int = 0  # stage 1, toy world only: the decoder answers "where should the gripper go?" (0 = none)
     filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (REFERENCE s.5)
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
@@ -248,7 +248,8 @@ def statistics(suites: dict, aux: dict) -> dict:
 
 def text_tokenizer(suites: dict, aux: dict) -> mv.SentencePieceTokenizer:
     """The tiny model's tokenizer: SentencePiece (Llama-2's settings) trained on the prompts of the run's own
-    instructions, which come out as whole-word pieces; other text still encodes, through byte fallback.
+    instructions and on stage 1's questions about them (GROUND_PROMPT), which come out as whole-word pieces;
+    other text still encodes, through byte fallback.
 
     DESIGN.md has the tiny model read bytes. That makes a toy prompt about 90 tokens, against 25 here, and a
     training step 2.4x dearer (MetaVLAConfig.tiny): in the same minutes a run sees 2.4x fewer samples."""
@@ -559,20 +560,20 @@ def train(argv=None) -> dict:
         tokenizer = mv.SentencePieceTokenizer(stored) if resume else text_tokenizer(suites, aux)
     model = build_model(cfg, tiny, overrides, device, tokenizer)  # same seed, so every rank starts from the same weights
     model.dataset_statistics = statistics(suites, aux)
-    vision = {}
+    stages = {}  # stages 0 and 1: their figures join the summary
     if cfg.vision_steps and not resume:  # a resumed run reads the pre-trained tower from its checkpoint
-        vision = pretrain_vision(model, target_suites(cfg, suites), cfg, show=rank == 0)
+        stages = pretrain_vision(model, target_suites(cfg, suites), cfg, show=rank == 0)
         if rank == 0:
-            print(f"stage 0: {cfg.vision_steps} vision steps in {vision['vision_seconds']:.0f} s; the tower places the "
-                  f"gripper within {vision['vision_gripper_px']} px and objects within {vision['vision_object_px']} px "
+            print(f"stage 0: {cfg.vision_steps} vision steps in {stages['vision_seconds']:.0f} s; the tower places the "
+                  f"gripper within {stages['vision_gripper_px']} px and objects within {stages['vision_object_px']} px "
                   "(mean error per axis)", file=sys.stderr)
     if cfg.freeze_vision:
         model.towers.requires_grad_(False)
     if cfg.ground_steps and not resume:
-        vision.update(pretrain_grounding(model, target_suites(cfg, suites), cfg, show=rank == 0))
+        stages.update(pretrain_grounding(model, target_suites(cfg, suites), cfg, show=rank == 0))
         if rank == 0:
-            print(f"stage 1: {cfg.ground_steps} grounding steps in {vision['ground_seconds']:.0f} s; the decoder answers "
-                  f"'where should the gripper go?' within {vision['ground_px']} px (mean error per axis)", file=sys.stderr)
+            print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder answers "
+                  f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
@@ -642,7 +643,7 @@ def train(argv=None) -> dict:
         context_bank.load_state_dict(last_draw)
         refresh_context(model, context_bank)
         context_bank.load_state_dict(after)
-    summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux, **vision}
+    summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux, **stages}
     if is_main:
         metrics_file.close()
         ckpt = save_checkpoint(model, cfg, {**run, "last_draw": last_draw, "training_context": training_context},

@@ -184,8 +184,8 @@ def test_stage_0_learns_where_things_are(toy):
     assert errors[1]["vision_object_px"] < 0.5 * errors[0]["vision_object_px"]
 
 
-def test_stage_1_learns_to_answer_where_things_are(toy):
-    """The decoder's grounding questions: its answers' position errors fall well below a fresh decoder's."""
+def test_stage_1_learns_where_the_gripper_should_go(toy):
+    """Stage 1's questions: the decoder's answers' position errors fall well below a fresh decoder's."""
     cfg = train.TrainConfig(data=str(toy), batch_size=16, lr=1e-3, recipe="sft")
     suites, aux = train.load_suites(cfg, tiny=True)
     tokenizer = train.text_tokenizer(suites, aux)
