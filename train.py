@@ -14,8 +14,10 @@ One step (DESIGN.md, "One training step"):
 
 Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
 the paper's default; auxiliary tasks enter the *context bank* only), `metavla-stochastic` (+ latent path).
-Before step 1 of a tiny run, stage 0 pre-trains the vision tower on the toy world's state and freezes it
-(`--vision-steps`, `--freeze-vision`): the stand-in for OpenVLA's pre-trained towers (section "Stage 0").
+A tiny run reads text in word pieces (`text_tokenizer`), and before step 1 it runs two stages on the toy
+world's state: stage 0 pre-trains the vision tower and freezes it (`--vision-steps`, `--freeze-vision`), the
+stand-in for OpenVLA's pre-trained towers; stage 1 teaches the decoder where the gripper should go
+(`--ground-steps`), the stand-in for the grounding a VLM has learnt (sections "Stage 0" and "Stage 1").
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
 Checkpoints are the directory of DESIGN.md, written atomically; `--resume` restores optimiser, step, RNG
@@ -248,7 +250,7 @@ def statistics(suites: dict, aux: dict) -> dict:
 
 def text_tokenizer(suites: dict, aux: dict) -> mv.SentencePieceTokenizer:
     """The tiny model's tokenizer: SentencePiece (Llama-2's settings) trained on the prompts of the run's own
-    instructions and on stage 1's questions about them (GROUND_PROMPT), which come out as whole-word pieces;
+    instructions and on stage 1's questions about them (GROUND_PROMPT, below), which come out as whole-word pieces;
     other text still encodes, through byte fallback.
 
     DESIGN.md has the tiny model read bytes. That makes a toy prompt about 90 tokens, against 25 here, and a
@@ -310,7 +312,7 @@ def refresh_context(model: mv.MetaVLA, bank, chunk: int = 64) -> dict:
 #
 # OpenVLA's towers arrive pre-trained (DINOv2, SigLIP). A tiny tower trained from scratch together with the
 # decoder collapses instead: after 600 steps on toy_goal the action loss with every image swapped for another
-# frame's equals the loss with the right images (README, "How the tiny run learns to see"). The stand-in is a
+# frame's equals the loss with the right images (README, "How the tiny run learns to see and to find"). The stand-in is a
 # short supervised stage on what the toy demos store besides the frames, the world's state. Per patch: which
 # things have their centre in it, where they are in table units, and the gripper's look
 # (toy_world.patch_targets). A linear head reads them off the patch features and is dropped afterwards; with
@@ -389,6 +391,16 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
             "vision_gripper_px": round(float(gripper_px), 2), "vision_object_px": round(float(object_px), 2)}
 
 
+# ----------------------------------------------------------------------------------------------------
+# Stage 1 (toy world): the decoder learns where the gripper should go
+#
+# After stage 0 the policy saw, but outside toy_goal (one fixed layout) it did not find the object its
+# instruction names (README, "Finding the named object"). An action label says where the target is only near
+# it: farther away dx, dy saturate at +-1 and carry just the direction. Stage 1's answer is the position itself,
+# at every frame. Its questions are of the kind embodied chain-of-thought training adds to OpenVLA (Zawalski et
+# al. 2024: the gripper's position and the objects' boxes, as text); here they come before the VLA steps, from
+# the states stored with the demos.
+
 GROUND_PROMPT = "In: Where should the gripper go to {}?\nOut:"  # stage 1's question, in OpenVLA's prompt form
 
 
@@ -396,13 +408,8 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     """Stage 1: `cfg.ground_steps` AdamW steps (the VLA's --lr and batch size) teaching the decoder to answer
     "In: Where should the gripper go to {instruction}?\nOut: " with a table position x, y as two action tokens
     and EOS, on random frames of the target suites. The answer is where the scripted expert heads from that
-    frame (toy_world.ToyExpert.plan): the object to pick up, or the destination of the one held.
-    -> the last 50 steps' mean position error, in frame pixels.
-
-    Why: an action label says where the target is only near it; farther away dx, dy saturate at +-1 and carry
-    just the direction. This answer is the position itself, at every frame. The questions are of the kind
-    embodied chain-of-thought training adds to OpenVLA (Zawalski et al. 2024: the gripper's position and the
-    objects' boxes, as text); here they come before the VLA steps, from the states stored with the demos."""
+    frame (toy_world.ToyExpert.plan): the object to pick up, or the destination of the one held. MAR has no
+    context yet and is bypassed. -> the last 50 steps' mean position error, in frame pixels."""
     from tqdm import tqdm
 
     samples, _ = vision_samples(suites, "--ground-steps")
@@ -410,7 +417,8 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + 1)
-    no_context = None if model.mar is None else torch.zeros(cfg.batch_size, model.mar.out_dim, device=model.llm.lm_head.weight.device)
+    device = model.llm.lm_head.weight.device
+    no_context = None if model.mar is None else torch.zeros(cfg.batch_size, model.mar.out_dim, device=device)  # m = 0
     t0, window = time.time(), collections.deque(maxlen=50)
     bar = tqdm(range(cfg.ground_steps), desc="stage 1: grounding", disable=not show, dynamic_ncols=True)
     for step in bar:
@@ -425,7 +433,7 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
             questions.append(instruction[0])
             answers.append(2 * target - 1)  # -> the bins' [-1, 1]
         ids, mask, labels = model.tokenize(questions, np.stack(answers), template=GROUND_PROMPT)
-        out = model(model.preprocess(np.stack(images)), ids, mask, labels, mar_vector=no_context)  # no context yet
+        out = model(model.preprocess(np.stack(images)), ids, mask, labels, mar_vector=no_context)  # (B, T, V) logits
         out.loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
