@@ -723,6 +723,7 @@ class Batch:
     action_mask: np.ndarray  # (B, A_max) bool, True on the sample's real action dims
     datasets: list  # statistics key of each sample
     tasks: list  # task name of each sample (LIBERO file stem)
+    indices: np.ndarray  # (B,) each sample's transition index in its dataset (a view's: in the whole dataset)
 
 
 def _resize_uint8(images: np.ndarray, shape) -> np.ndarray:  # (n, h, w, 3) -> (n, H, W, 3)
@@ -733,8 +734,9 @@ def _resize_uint8(images: np.ndarray, shape) -> np.ndarray:  # (n, h, w, 3) -> (
 
 def _make_batch(parts: list, width: int) -> Batch:
     """parts: [(dataset or view, positions)] -> one Batch; images of another size are resized to the first's."""
-    images, instructions, actions, masks, names, tasks = [], [], [], [], [], []
+    images, instructions, actions, masks, names, tasks, indices = [], [], [], [], [], [], []
     for ds, positions in parts:
+        indices.append(ds.indices[positions] if isinstance(ds, DatasetView) else np.asarray(positions, dtype=int))
         img, text, act, task = ds.load(positions)
         if images and img.shape[1:] != images[0].shape[1:]:
             img = _resize_uint8(img, images[0].shape[1:3])
@@ -748,7 +750,8 @@ def _make_batch(parts: list, width: int) -> Batch:
         masks.append(m)
         names.extend([ds.name] * len(act))
         tasks.extend(task)
-    return Batch(np.concatenate(images), instructions, np.concatenate(actions), np.concatenate(masks), names, tasks)
+    return Batch(np.concatenate(images), instructions, np.concatenate(actions), np.concatenate(masks), names, tasks,
+                 np.concatenate(indices))
 
 
 class TargetBank:

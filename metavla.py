@@ -124,6 +124,12 @@ class MetaVLAConfig:
     # LoRA adapters on the backbone's linear layers (0 = none); stored so a LoRA checkpoint reloads as is.
     lora_rank: int = 0
     lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
+    # Plan tokens (the tiny run's, toy world only; 0 = OpenVLA, which emits the action tokens alone): before
+    # the action the decoder names, as action-bin tokens in [-1, 1], where the gripper heads (2: target x, y) or
+    # where it is and where it heads (4: gripper x, y, target x, y), in the manner of embodied chain-of-thought
+    # (Zawalski et al. 2024, who add the gripper's position and the objects' boxes as text); the action tokens
+    # then attend to that answer.
+    plan_tokens: int = 0
 
     def __post_init__(self):
         self.towers = tuple(ViTConfig(**t) if isinstance(t, dict) else t for t in self.towers)
@@ -141,6 +147,8 @@ class MetaVLAConfig:
             raise ValueError(f"MetaVLAConfig: {self.n_bins} action bins do not fit below base_vocab {self.base_vocab}")
         if self.mar_y_width < self.action_dim:
             raise ValueError(f"MetaVLAConfig: mar_y_width {self.mar_y_width} is smaller than action_dim {self.action_dim}")
+        if self.plan_tokens not in (0, 2, 4):
+            raise ValueError(f"MetaVLAConfig: plan_tokens must be 0 (none), 2 (target x, y) or 4 (gripper x, y, target x, y), got {self.plan_tokens}")
 
     @property
     def image_size(self) -> int:
@@ -648,6 +656,7 @@ class VLAOutput:
     logits: torch.Tensor  # (B, 1 + P + T - 1, V) over [BOS, patches, rest of the prompt (+ actions)]
     loss: torch.Tensor | None = None  # ce (+ kl with the stochastic path)
     ce: torch.Tensor | None = None  # "imitation loss": mean CE over action tokens + EOS
+    plan_ce: torch.Tensor | None = None  # mean CE over the plan tokens (config.plan_tokens), part of `loss`
     kl: torch.Tensor | None = None
     action_accuracy: torch.Tensor | None = None
     l1_loss: torch.Tensor | None = None  # L1 of decoded bin centres, normalised [-1, 1] space
@@ -760,12 +769,17 @@ class MetaVLA(nn.Module):
         w = self.llm.lm_head.weight
         return px.to(device=w.device, dtype=w.dtype)
 
-    def tokenize(self, instructions, actions=None, action_mask=None, template: str = PROMPT):
+    def tokenize(self, instructions, actions=None, action_mask=None, template: str = PROMPT, plans=None):
         """Prompts (+ normalised actions, + EOS) -> input_ids, attention_mask, labels (B, T), right-padded.
 
         Labels cover exactly the action tokens and EOS (REFERENCE s.2); `action_mask` (B, A) marks the
         real dimensions of zero-padded actions (a 7-DoF sample in a batch that also holds 14-DoF ones).
+        With `config.plan_tokens`, `plans` (B, 2) in [-1, 1] come first: [plan x, plan y, action, EOS].
         """
+        n_plan = self.config.plan_tokens
+        if actions is not None and n_plan and (plans is None or np.shape(plans) != (len(instructions), n_plan)):
+            raise ValueError(f"tokenize: this model names a plan before its action (plan_tokens {n_plan}); expected "
+                             f"plans of shape ({len(instructions)}, {n_plan}), got {None if plans is None else np.shape(plans)}")
         rows, label_rows = [], []
         for i, instruction in enumerate(instructions):
             ids = prompt_ids(self.tokenizer, instruction, template)
@@ -775,7 +789,8 @@ class MetaVLA(nn.Module):
             a = np.asarray(actions[i])
             if action_mask is not None:
                 a = a[np.asarray(action_mask[i], dtype=bool)]
-            tail = self.action_tokenizer.encode(a).tolist() + [self.config.eos_id]
+            plan = self.action_tokenizer.encode(np.asarray(plans[i])).tolist() if n_plan else []
+            tail = plan + self.action_tokenizer.encode(a).tolist() + [self.config.eos_id]
             rows.append(ids + tail)
             label_rows.append([IGNORE_INDEX] * len(ids) + tail)
         T = max(map(len, rows))
@@ -864,14 +879,15 @@ class MetaVLA(nn.Module):
             logits = logits + self.mar_head(mar_vector)[:, None, :]  # W_m m is the same at every position
         out = VLAOutput(logits=logits, kl=kl, x_T=x_T)
         if full_labels is not None:
-            out.ce, out.action_accuracy, out.l1_loss = imitation_metrics(logits, full_labels, self.action_tokenizer)
-            out.loss = out.ce if kl is None else out.ce + kl
+            out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = imitation_metrics(
+                logits, full_labels, self.action_tokenizer, self.config.plan_tokens)
+            out.loss = out.ce + (0.0 if out.plan_ce is None else out.plan_ce) + (0.0 if kl is None else kl)
         return out
 
     def label_actions(self, full_labels):
         """Normalised target actions y_T (B, mar_y_width) decoded from the labels (bin centres), + mask."""
         B, W = full_labels.shape[0], self.config.mar_y_width
-        is_action = full_labels > self.action_tokenizer.begin_id
+        is_action = action_positions(full_labels, self.action_tokenizer, self.config.plan_tokens)
         counts = is_action.sum(1)
         y = torch.zeros(B, W, device=full_labels.device, dtype=self.llm.lm_head.weight.dtype)
         y_mask = torch.arange(W, device=full_labels.device)[None] < counts[:, None]
@@ -881,12 +897,14 @@ class MetaVLA(nn.Module):
     # -- acting -------------------------------------------------------------------------------------------
 
     @torch.no_grad()
-    def predict_action(self, images, instructions, unnorm_key=None) -> np.ndarray:
+    def predict_action(self, images, instructions, unnorm_key=None, return_plan=False):
         """Greedy actions for a batch of observations: images uint8 (B, H, W, 3) upright (or one (H, W, 3))
         and instructions (a list, or one string). Returns un-normalised actions (B, A) (or (A,)) in the
         dataset's convention (LIBERO: gripper 1 = open, 0 = close; the environment adapter maps it back).
+        With plan tokens (config.plan_tokens) the plan is decoded first; `return_plan` also returns it,
+        (B, 2) (or (2,)) in [-1, 1].
 
-        Prefill [BOS, patches, prompt] once, run MAR once on x_T, then decode A tokens with the KV cache.
+        Prefill [BOS, patches, prompt] once, run MAR once on x_T, then decode the tokens with the KV cache.
         """
         single = isinstance(instructions, str)
         images = np.asarray(images)
@@ -896,7 +914,7 @@ class MetaVLA(nn.Module):
             raise ValueError(f"predict_action: expected images (B, H, W, 3) for {len(instructions)} instructions, got {images.shape}")
         key = self.resolve_unnorm_key(unnorm_key)
         stats = self.dataset_statistics[key]["action"]
-        A = len(stats["q01"])
+        A, n_plan = len(stats["q01"]), self.config.plan_tokens
         was_training = self.training
         if was_training:  # walking every module costs ~0.4 ms: only when needed
             self.eval()
@@ -909,18 +927,21 @@ class MetaVLA(nn.Module):
         bias = self.mar_head(self.mar_vector(x_T)[0]) if self.mar is not None else 0.0  # (B, V), once per action
         logits = self.llm.lm_head(x_T) + bias
         tokens = []
-        for step in range(A):
+        for step in range(n_plan + A):
             # Only the base vocabulary's last n_bins ids are actions; OpenVLA takes a plain argmax too.
             next_id = logits.argmax(-1)  # (B,)
             tokens.append(next_id)
-            if step + 1 < A:
+            if step + 1 < n_plan + A:
                 h = self.llm.hidden(self.llm.embed_tokens(next_id[:, None]), torch.ones_like(next_id[:, None]), cache)
                 logits = self.llm.lm_head(h[:, -1]) + bias
         if was_training:
             self.train()
-        ids = torch.stack(tokens, dim=1).cpu().numpy()  # (B, A)
-        actions = unnormalize(self.action_tokenizer.decode(ids), stats)
-        return actions[0] if single else actions
+        ids = torch.stack(tokens, dim=1).cpu().numpy()  # (B, n_plan + A)
+        actions = unnormalize(self.action_tokenizer.decode(ids[:, n_plan:]), stats)
+        if not return_plan:
+            return actions[0] if single else actions
+        plans = self.action_tokenizer.decode(ids[:, :n_plan])  # (B, n_plan)
+        return (actions[0], plans[0]) if single else (actions, plans)
 
     def resolve_unnorm_key(self, unnorm_key=None) -> str:
         """OpenVLA's rule: no key is fine when there is one dataset; a suite name also matches its
@@ -981,19 +1002,35 @@ class MetaVLA(nn.Module):
         return model
 
 
-def imitation_metrics(logits, labels, action_tokenizer: ActionTokenizer):
+def plan_positions(labels, n_plan: int):
+    """(B, T) bool: the first `n_plan` labelled tokens of each row, the plan that precedes the action."""
+    labelled = labels != IGNORE_INDEX
+    return labelled & (labelled.long().cumsum(1) <= n_plan)
+
+
+def action_positions(labels, action_tokenizer: ActionTokenizer, n_plan: int = 0):
+    """(B, T) bool: the labelled action tokens (ids above `begin_id`; not EOS, not the plan)."""
+    return (labels > action_tokenizer.begin_id) & ~plan_positions(labels, n_plan)
+
+
+def imitation_metrics(logits, labels, action_tokenizer: ActionTokenizer, n_plan: int = 0):
     """OpenVLA's `vla-scripts/finetune.py`: the CE over labelled tokens (actions + EOS), and accuracy and
     L1 over action tokens only (ids above `begin_id`, EOS excluded), L1 between decoded bin centres.
-    logits (B, T, V) and labels (B, T) are aligned with the input: position t predicts token t + 1."""
+    logits (B, T, V) and labels (B, T) are aligned with the input: position t predicts token t + 1.
+    With `n_plan` plan tokens before the action: their CE apart (else None), and no plan token in the others."""
     logits, target = logits[:, :-1], labels[:, 1:]
-    ce = F.cross_entropy(logits.float().reshape(-1, logits.shape[-1]), target.reshape(-1), ignore_index=IGNORE_INDEX)
+    labelled = target != IGNORE_INDEX
+    nll = F.cross_entropy(logits[labelled].float(), target[labelled], reduction="none")  # (N,) per labelled token
+    plan = plan_positions(target, n_plan)[labelled]  # (N,)
+    ce = nll[~plan].mean()
+    plan_ce = nll[plan].mean() if n_plan else None
     with torch.no_grad():
         pred = logits.argmax(-1)
-        is_action = target > action_tokenizer.begin_id
+        is_action = action_positions(target, action_tokenizer, n_plan)
         accuracy = (pred[is_action] == target[is_action]).float().mean()
         decode = action_tokenizer.decode_torch
         l1 = (decode(pred[is_action]) - decode(target[is_action])).abs().mean()
-    return ce, accuracy, l1
+    return ce, accuracy, l1, plan_ce
 
 
 def unnormalize(actions, stats) -> np.ndarray:

@@ -14,10 +14,11 @@ One step (DESIGN.md, "One training step"):
 
 Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
 the paper's default; auxiliary tasks enter the *context bank* only), `metavla-stochastic` (+ latent path).
-A tiny run reads text in word pieces (`text_tokenizer`), and before step 1 it runs two stages on the toy
-world's state: stage 0 pre-trains the vision tower and freezes it (`--vision-steps`, `--freeze-vision`), the
-stand-in for OpenVLA's pre-trained towers; stage 1 teaches the decoder where the gripper should go
-(`--ground-steps`), the stand-in for the grounding a VLM has learnt (sections "Stage 0" and "Stage 1").
+A tiny run reads text in word pieces (`text_tokenizer`); before step 1, stage 0 pre-trains the vision tower on
+the toy world's state and freezes it (`--vision-steps`, `--freeze-vision`), the stand-in for OpenVLA's
+pre-trained towers; at every step the decoder first names its plan, where the gripper is and where it heads,
+then the action (`--plan-tokens 4`, section "Plans"). Stage 1 (`--ground-steps`, for models without plan
+tokens) asks the same question before the VLA steps instead.
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
 Checkpoints are the directory of DESIGN.md, written atomically; `--resume` restores optimiser, step, RNG
@@ -77,6 +78,8 @@ class TrainConfig:
     vision_batch_size: int = 64
     freeze_vision: bool = False  # keep the vision tower(s) fixed while the VLA trains
     ground_steps: int = 0  # stage 1, toy world only: the decoder answers "where should the gripper go?" (0 = none)
+    plan_tokens: int = 0  # toy world only: before each action the decoder names where the gripper heads (2: x, y), or
+    # where it is and where it heads (4: gripper x, y, target x, y); 0 = the action alone, as OpenVLA
     filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (REFERENCE s.5)
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
@@ -89,6 +92,11 @@ class TrainConfig:
             raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
         if self.K < 1 or self.b_C < 1 or self.batch_size < 1 or self.vision_batch_size < 1:
             raise ValueError("--K, --b-C, --batch-size and --vision-batch-size must be positive")
+        if self.plan_tokens not in (0, 2, 4):
+            raise ValueError(f"--plan-tokens must be 0 (none), 2 (target x, y) or 4 (gripper x, y, target x, y), got {self.plan_tokens}")
+        if self.plan_tokens and self.ground_steps:
+            raise ValueError(f"--ground-steps {self.ground_steps} with --plan-tokens {self.plan_tokens}: stage 1 asks what the "
+                             "plan tokens already answer at every VLA step; pass --ground-steps 0 (or --plan-tokens 0)")
         if self.vision_steps < 0 or self.ground_steps < 0:
             raise ValueError(f"--vision-steps and --ground-steps must be 0 or more, got {self.vision_steps}, {self.ground_steps}")
         if not 0.0 < self.context_fraction < 1.0:
@@ -154,7 +162,7 @@ TINY_TEXT_VOCAB = 512  # 3 specials + 256 bytes + 253 merges: every word of the 
 # decoder where things are (pretrain_grounding).
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, K=200, b_C=16,
                      log_every=25, eval_trials=5, vision_steps=1000, freeze_vision=True, image_aug=False,
-                     ground_steps=1000)
+                     plan_tokens=4)
 
 
 def parse_args(argv=None):
@@ -267,10 +275,13 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
         model = mv.MetaVLA.from_pretrained(cfg.init, dtype=torch.float32, device=device, **overrides)
     elif tiny:
         torch.manual_seed(cfg.seed)
-        model = mv.MetaVLA(mv.MetaVLAConfig.tiny(text_vocab=tokenizer.vocab_size, **overrides), tokenizer)
+        config = mv.MetaVLAConfig.tiny(text_vocab=tokenizer.vocab_size, plan_tokens=cfg.plan_tokens, **overrides)
+        model = mv.MetaVLA(config, tokenizer)
         model = model.ordinal_action_rows().to(device)  # a decoder from scratch: the bins' order given at init
     else:
         raise TrainError("no model: pass --init DIR (e.g. the openvla-7b checkpoint) or use --tiny")
+    if model.config.plan_tokens != cfg.plan_tokens:  # no weights depend on it: an --init model takes the run's
+        model.config = dataclasses.replace(model.config, plan_tokens=cfg.plan_tokens)
     if cfg.uses_mar and model.mar is None:
         sizes = {k: overrides[k] for k in ("mar_hidden", "mar_latent", "mar_heads") if k in overrides}
         model.enable_mar(stochastic=cfg.recipe == "metavla-stochastic", **sizes)
@@ -327,8 +338,9 @@ def vision_samples(suites: dict, flag: str = "--vision-steps") -> tuple:
     samples, worlds, kinds = [], {}, set()
     for name, ds in suites.items():
         if name not in toy_world.SUITES or name == toy_world.TOY_AUX:
-            raise TrainError(f"{flag}: {name} is not a toy target suite; stages 0 and 1 learn from toy-world states "
-                             f"(real models come pre-trained: use --vision-steps 0 --ground-steps 0)")
+            raise TrainError(f"{flag}: {name} is not a toy target suite; stages 0 and 1 and the plan tokens learn from "
+                             "toy-world states (real models come pre-trained and emit actions alone: use --vision-steps 0 "
+                             "--plan-tokens 0)")
         tasks = {t.name: t for t in toy_world.SUITES[name]}
         first = 0
         for episode in ds.episodes:
@@ -392,14 +404,38 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
 
 
 # ----------------------------------------------------------------------------------------------------
-# Stage 1 (toy world): the decoder learns where the gripper should go
+# Plans (toy world): where the gripper is and where it heads, named before each action
 #
 # After stage 0 the policy saw, but outside toy_goal (one fixed layout) it did not find the object its
-# instruction names (README, "Finding the named object"). An action label says where the target is only near
-# it: farther away dx, dy saturate at +-1 and carry just the direction. Stage 1's answer is the position itself,
-# at every frame. Its questions are of the kind embodied chain-of-thought training adds to OpenVLA (Zawalski et
-# al. 2024: the gripper's position and the objects' boxes, as text); here they come before the VLA steps, from
-# the states stored with the demos.
+# instruction names (README, "How the tiny run learns to see and to find"). An action label says where
+# the target is only near it: farther away dx, dy saturate at +-1 and carry just the direction. Embodied
+# chain-of-thought training (Zawalski et al. 2024) has OpenVLA write grounded text before its action: the
+# gripper's position, the objects' boxes, the next move. Here the decoder writes, as four action-bin tokens,
+# the gripper's x, y and the x, y it heads for (`--plan-tokens 4`), and the action tokens attend to them: the
+# action becomes a function of four numbers the decoder has just written, and each frame's plan is a label for
+# the position itself, also far from the target. Measured (README): with the plan, toy_goal went from 7 to 50
+# of 50 episodes in the tiny run's 3000 steps; the other suites still head for the wrong object.
+
+def expert_plans(suites: dict, flag: str, n: int = 2) -> dict:
+    """{suite: (N, n)}: for every frame, where the scripted expert heads from it (toy_world.ToyExpert.plan: the
+    object to pick up, or the destination of the one held; n = 2), after the gripper's own position (n = 4), in
+    table units mapped to the bins' [-1, 1]. The plan tokens' labels (--plan-tokens), and stage 1's answer
+    (n = 2). `flag` is named when a suite is not a toy one."""
+    samples, _ = vision_samples(suites, flag)
+    plans = {name: np.zeros((len(ds), n), dtype=np.float32) for name, ds in suites.items()}
+    for ds, index, world, state in samples:
+        world.set_state(state)
+        target, _ = toy_world.ToyExpert.plan(world, 0)  # (2,) table units in [0, 1]
+        plans[ds.name][index] = 2 * (target if n == 2 else np.concatenate([world.arm[0], target])) - 1
+    return plans
+
+
+# ----------------------------------------------------------------------------------------------------
+# Stage 1 (toy world, models without plan tokens): the decoder learns where the gripper should go
+#
+# The plan's question asked once, before the VLA steps, from the states stored with the demos: "where should the
+# gripper go to {instruction}?", answered with expert_plans' x, y. It came before the plan tokens (README) and
+# helped less: 7 of 200 episodes in the tiny run, against 50 with the plan tokens.
 
 GROUND_PROMPT = "In: Where should the gripper go to {}?\nOut:"  # stage 1's question, in OpenVLA's prompt form
 
@@ -412,26 +448,27 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     context yet and is bypassed. -> the last 50 steps' mean position error, in frame pixels."""
     from tqdm import tqdm
 
-    samples, _ = vision_samples(suites, "--ground-steps")
-    frame = next(iter(suites.values())).image_shape[0]
+    plans = expert_plans(suites, "--ground-steps")
+    names = list(suites)
+    sizes = np.array([len(suites[n]) for n in names])
+    starts = np.concatenate([[0], np.cumsum(sizes)])  # frames of all suites in one range
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + 1)
     device = model.llm.lm_head.weight.device
+    frame = next(iter(suites.values())).image_shape[0]
     no_context = None if model.mar is None else torch.zeros(cfg.batch_size, model.mar.out_dim, device=device)  # m = 0
     t0, window = time.time(), collections.deque(maxlen=50)
     bar = tqdm(range(cfg.ground_steps), desc="stage 1: grounding", disable=not show, dynamic_ncols=True)
     for step in bar:
-        picks = torch.randint(len(samples), (cfg.batch_size,), generator=generator).tolist()
+        picks = torch.randint(int(starts[-1]), (cfg.batch_size,), generator=generator).numpy()
+        which = np.searchsorted(starts, picks, side="right") - 1
         images, questions, answers = [], [], []
-        for i in picks:
-            ds, index, world, state = samples[i]
-            world.set_state(state)
-            image, instruction, _, _ = ds.load([index])
-            target, _ = toy_world.ToyExpert.plan(world, 0)  # (2,) table units in [0, 1]
+        for k, i in zip(which, picks - starts[which]):
+            image, instruction, _, _ = suites[names[k]].load([i])
             images.append(image[0])
             questions.append(instruction[0])
-            answers.append(2 * target - 1)  # -> the bins' [-1, 1]
+            answers.append(plans[names[k]][i])
         ids, mask, labels = model.tokenize(questions, np.stack(answers), template=GROUND_PROMPT)
         out = model(model.preprocess(np.stack(images)), ids, mask, labels, mar_vector=no_context)  # (B, T, V) logits
         out.loss.backward()
@@ -511,9 +548,12 @@ def plot_curves(metrics_path: Path, png: Path):
     if not rows:
         return
     steps = [r["step"] for r in rows]
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
-    for ax, key, title in zip(axes, ("action_accuracy", "imitation_loss", "l1_loss"),
-                              ("Action accuracy", "Imitation loss (CE)", "L1 loss (normalised)")):
+    panels = [("action_accuracy", "Action accuracy"), ("imitation_loss", "Imitation loss (CE)"),
+              ("l1_loss", "L1 loss (normalised)")]
+    if "plan_loss" in rows[0]:  # --plan-tokens: the plan's CE, beside the action's
+        panels.append(("plan_loss", "Plan loss (CE)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
+    for ax, (key, title) in zip(axes, panels):
         ax.plot(steps, [r[key] for r in rows], lw=1.2)
         ax.set_title(title)
         ax.set_xlabel("step")
@@ -582,6 +622,8 @@ def train(argv=None) -> dict:
         if rank == 0:
             print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder answers "
                   f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
+    # The plan tokens' labels, per frame of each target suite (toy world only)
+    plans = expert_plans(target_suites(cfg, suites), "--plan-tokens", cfg.plan_tokens) if cfg.plan_tokens else None
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
@@ -622,7 +664,8 @@ def train(argv=None) -> dict:
             last_draw = refresh_context(model, context_bank)  # every K steps: new context pairs, new memory
         batch = target_bank.next_batch()
         px = model.preprocess(batch.images, train=cfg.image_aug, generator=generator)
-        ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask)
+        plan = None if plans is None else np.stack([plans[n][i] for n, i in zip(batch.datasets, batch.indices)])  # (B, 2)
+        ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask, plans=plan)
         with autocast:
             result = net(px, ids, mask, labels)
         result.loss.backward()
@@ -632,6 +675,8 @@ def train(argv=None) -> dict:
                "action_accuracy": result.action_accuracy.item(), "l1_loss": result.l1_loss.item()}
         if result.kl is not None:
             row["kl"] = result.kl.item()
+        if result.plan_ce is not None:
+            row["plan_loss"] = result.plan_ce.item()
         window.append(row)
         if is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.max_steps):
             mean = {k: float(np.mean([r[k] for r in window])) for k in window[0]}

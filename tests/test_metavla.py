@@ -205,12 +205,59 @@ def test_metrics_on_a_hand_built_example():
     logits = torch.full((1, 6, V), -10.0)
     for t, p in enumerate(pred):
         logits[0, t, p] = 10.0
-    ce, acc, l1 = mv.imitation_metrics(logits, labels, tok)
+    ce, acc, l1, plan_ce = mv.imitation_metrics(logits, labels, tok)
     assert acc.item() == pytest.approx(2 / 3)  # EOS is not an action token
     assert l1.item() == pytest.approx((2 / 255) / 3, abs=1e-6)
     logp = torch.log_softmax(logits[0, 1:5], -1)
     want = -(logp[0, 500] + logp[1, 400] + logp[2, 300] + logp[3, 2]) / 4
     assert ce.item() == pytest.approx(want.item(), rel=1e-5)
+
+
+def test_plan_tokens_come_first_and_are_scored_apart(tiny):
+    """config.plan_tokens: the labels are [plan x, plan y, action, EOS]; the plan's CE is its own term, and the
+    imitation loss, accuracy and L1 are the action's alone, as without a plan; MAR's y_T holds the action only."""
+    torch.manual_seed(0)
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(plan_tokens=2, mar=True)).eval()
+    actions, plans = np.array([[0.1, -0.2, 0.3, 0.0, 0.5, -1.0, 1.0]]), np.array([[-0.5, 0.25]])
+    with pytest.raises(ValueError, match=r"plan_tokens 2.*\(1, 2\)"):
+        model.tokenize(["open the drawer"], actions)
+    ids, mask, labels = model.tokenize(["open the drawer"], actions, plans=plans)
+    at, n = model.action_tokenizer, int(mask[0].sum())
+    tail = at.encode(plans[0]).tolist() + at.encode(actions[0]).tolist() + [model.config.eos_id]
+    assert labels[0, n - 10:n].tolist() == tail and (labels[0, :n - 10] == mv.IGNORE_INDEX).all()
+    with torch.no_grad():
+        model.mar_head.weight.normal_()  # MAR's output reaches the logits
+        model.set_context(torch.randn(5, 128), torch.rand(5, 14), torch.ones(5, 14, dtype=torch.bool))
+        out = model(torch.randn(1, 3, 64, 64), ids, mask, labels)
+    full = model.expand_mask(labels, mv.IGNORE_INDEX)[0, 1:]
+    where = torch.nonzero(full != mv.IGNORE_INDEX)[:, 0]  # the 10 labelled positions, each predicted one before
+    nll = -torch.log_softmax(out.logits[0, where], -1)[torch.arange(10), full[where]]
+    assert out.plan_ce.item() == pytest.approx(nll[:2].mean().item(), rel=1e-5)
+    assert out.ce.item() == pytest.approx(nll[2:].mean().item(), rel=1e-5)
+    assert out.loss.item() == pytest.approx(out.ce.item() + out.plan_ce.item(), rel=1e-5)
+    hits = out.logits[0, where[2:9]].argmax(-1) == full[where[2:9]]
+    assert out.action_accuracy.item() == pytest.approx(hits.float().mean().item())
+    y, y_mask = model.label_actions(model.expand_mask(labels, mv.IGNORE_INDEX))
+    assert y_mask[0].tolist() == [True] * 7 + [False] * 7
+    np.testing.assert_allclose(y[0, :7].numpy(), at.decode(at.encode(actions[0])), atol=1e-6)
+
+
+def test_predict_action_decodes_the_plan_first(tiny):
+    """With plan tokens the greedy decoder names the plan, then the action follows from it: the first action
+    token is the argmax after prompt + plan."""
+    torch.manual_seed(1)
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(plan_tokens=2)).eval()
+    model.dataset_statistics = tiny.dataset_statistics  # q01 -1, q99 1: dx comes back as it is
+    image = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    action, plan = model.predict_action(image, "put the bowl on the plate", return_plan=True)
+    assert action.shape == (7,) and plan.shape == (2,)
+    at = model.action_tokenizer
+    ids, mask, _ = model.tokenize(["put the bowl on the plate"])
+    ids = torch.cat([ids, torch.as_tensor(at.encode(plan))[None]], dim=1)
+    with torch.no_grad():
+        logits = model(model.preprocess(image[None]), ids, torch.ones_like(ids)).logits
+    assert action[0] == pytest.approx(float(at.decode(logits[0, -1].argmax()[None])[0]))
+    assert np.array_equal(model.predict_action(image, "put the bowl on the plate"), action)
 
 
 def test_ordinal_action_rows_score_nearby_bins_higher():

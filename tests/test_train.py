@@ -21,7 +21,7 @@ import train
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--tiny", "--batch-size", "4", "--K", "2", "--b-C", "2", "--eval-trials", "0", "--log-every", "1",
         "--context-fraction", "0.5",  # 2 demos per task: one target, one context
-        "--vision-steps", "2", "--vision-batch-size", "4", "--ground-steps", "2"]
+        "--vision-steps", "2", "--vision-batch-size", "4"]  # --tiny: plan tokens (4), no stage 1
 
 
 @pytest.fixture(scope="module")
@@ -239,16 +239,58 @@ def test_a_frozen_tower_stays_as_stage_0_left_it(toy, tmp_path):
     assert not torch.equal(one["llm.lm_head.weight"], three["llm.lm_head.weight"])
 
 
-def test_stages_0_and_1_need_toy_suites(toy, tmp_path, capsys):
+def test_the_toy_stages_and_plans_need_toy_suites(toy, tmp_path, capsys):
+    """Stage 0, stage 1 and the plan tokens learn from toy-world states: other suites are refused in one line
+    that names the flag; stage 1 and the plan tokens ask the same, so not both."""
     (tmp_path / "libero").mkdir()
     (tmp_path / "libero" / "libero_goal").symlink_to(toy / "toy_goal")
     libero = FAST + ["--data", str(tmp_path / "libero"), "--out", str(tmp_path / "run")]
-    for flags, flag in (([], "--vision-steps"), (["--vision-steps", "0"], "--ground-steps")):
+    for flags, flag in (([], "--vision-steps"), (["--vision-steps", "0"], "--plan-tokens"),
+                        (["--vision-steps", "0", "--plan-tokens", "0", "--ground-steps", "2"], "--ground-steps")):
         assert train.main(libero + flags) == 2
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and f"{flag}: libero_goal is not a toy target suite" in lines[0]
-        assert "--vision-steps 0 --ground-steps 0" in lines[0]
-    assert train.main(libero + ["--vision-steps", "0", "--ground-steps", "0", "--max-steps", "1"]) == 0
+        assert "--vision-steps 0 --plan-tokens 0" in lines[0]
+    assert train.main(FAST + ["--data", str(toy), "--ground-steps", "2", "--out", str(tmp_path / "both")]) == 2
+    line = capsys.readouterr().err.strip()
+    assert "--ground-steps 2 with --plan-tokens 4" in line and "\n" not in line
+    assert train.main(libero + ["--vision-steps", "0", "--plan-tokens", "0", "--max-steps", "1"]) == 0
+
+
+def test_plan_labels_are_where_each_batch_frame_heads(toy):
+    """train.expert_plans via Batch.indices: each sample's plan is the gripper's position and the expert's next
+    target in its own frame's state (the batch's actions and images are that frame's too)."""
+    cfg = train.TrainConfig(data=str(toy), batch_size=16, context_fraction=0.5)
+    suites, aux = train.load_suites(cfg, tiny=True)
+    bank, _ = train.make_banks(cfg, suites, aux, 0, 1)
+    plans = train.expert_plans(suites, "--plan-tokens", 4)
+    batch = bank.next_batch()
+    for i, (name, index) in enumerate(zip(batch.datasets, batch.indices)):
+        ds = suites[name]
+        image, _, action, _ = ds.load([index])
+        assert np.array_equal(image[0], batch.images[i])
+        np.testing.assert_allclose(data.normalize_actions(action, ds.statistics())[0], batch.actions[i, :7], atol=1e-6)
+        episode = ds.episodes[ds.episode_of[index]]
+        world = toy_world.ToyWorld(next(t for t in toy_world.SUITES[name] if t.name == episode.task))
+        world.set_state(ds.states(episode)[list(episode.frames).index(ds.frame_of[index])])
+        target, _ = toy_world.ToyExpert.plan(world, 0)
+        np.testing.assert_allclose(plans[name][index], 2 * np.concatenate([world.arm[0], target]) - 1, atol=1e-6)
+
+
+def test_a_tiny_run_names_its_plan_before_acting(toy, tmp_path):
+    """--plan-tokens 4 (the tiny default): the checkpoint decodes gripper x, y and target x, y, then the action;
+    the plan's loss is logged beside the imitation loss."""
+    ckpt = run(toy, tmp_path, "--max-steps", "2")
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["plan_loss"] > 0 for r in rows)
+    model = mv.MetaVLA.from_pretrained(ckpt)
+    assert model.config.plan_tokens == 4
+    image = np.zeros((64, 64, 3), np.uint8)
+    action, plan = model.predict_action(image, "put the red box in the basket", unnorm_key="toy_object", return_plan=True)
+    assert action.shape == (7,) and plan.shape == (4,) and np.all(np.abs(plan) <= 1)
+    plain = run(toy, tmp_path / "plain", "--plan-tokens", "0", "--max-steps", "1")
+    assert "plan_loss" not in (tmp_path / "plain" / "metrics.jsonl").read_text()
+    assert mv.MetaVLA.from_pretrained(plain).config.plan_tokens == 0
 
 
 def test_real_auxiliary_data_directory_joins_the_context_bank(toy, tmp_path):
