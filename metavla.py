@@ -654,7 +654,7 @@ def merge_lora(module: nn.Module) -> nn.Module:
 @dataclass
 class VLAOutput:
     logits: torch.Tensor  # (B, 1 + P + T - 1, V) over [BOS, patches, rest of the prompt (+ actions)]
-    loss: torch.Tensor | None = None  # ce (+ kl with the stochastic path)
+    loss: torch.Tensor | None = None  # ce (+ plan_ce with plan tokens) (+ kl with the stochastic path)
     ce: torch.Tensor | None = None  # "imitation loss": mean CE over action tokens + EOS
     plan_ce: torch.Tensor | None = None  # mean CE over the plan tokens (config.plan_tokens), part of `loss`
     kl: torch.Tensor | None = None
@@ -774,7 +774,7 @@ class MetaVLA(nn.Module):
 
         Labels cover exactly the action tokens and EOS (REFERENCE s.2); `action_mask` (B, A) marks the
         real dimensions of zero-padded actions (a 7-DoF sample in a batch that also holds 14-DoF ones).
-        With `config.plan_tokens`, `plans` (B, 2) in [-1, 1] come first: [plan x, plan y, action, EOS].
+        With `config.plan_tokens` = n, `plans` (B, n) in [-1, 1] come first: [plan, action, EOS].
         """
         n_plan = self.config.plan_tokens
         if actions is not None and n_plan and (plans is None or np.shape(plans) != (len(instructions), n_plan)):
@@ -901,8 +901,8 @@ class MetaVLA(nn.Module):
         """Greedy actions for a batch of observations: images uint8 (B, H, W, 3) upright (or one (H, W, 3))
         and instructions (a list, or one string). Returns un-normalised actions (B, A) (or (A,)) in the
         dataset's convention (LIBERO: gripper 1 = open, 0 = close; the environment adapter maps it back).
-        With plan tokens (config.plan_tokens) the plan is decoded first; `return_plan` also returns it,
-        (B, 2) (or (2,)) in [-1, 1].
+        With plan tokens (config.plan_tokens = n) the plan is decoded first; `return_plan` also returns it,
+        (B, n) (or (n,)) in [-1, 1].
 
         Prefill [BOS, patches, prompt] once, run MAR once on x_T, then decode the tokens with the KV cache.
         """

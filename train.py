@@ -158,8 +158,8 @@ def _add_flag(p, name, type_name, default):
 TINY_TEXT_VOCAB = 512  # 3 specials + 256 bytes + 253 merges: every word of the toy instructions is one piece (480 suffice)
 # The tiny run's tower is pre-trained (stage 0) and then frozen. No image augmentation: the frozen tower reports
 # absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
-# zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). Stage 1 then teaches the
-# decoder where things are (pretrain_grounding).
+# zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). The decoder names its plan
+# before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same.
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, K=200, b_C=16,
                      log_every=25, eval_trials=5, vision_steps=1000, freeze_vision=True, image_aug=False,
                      plan_tokens=4)
@@ -333,15 +333,18 @@ XY_WEIGHT = 10.0  # the position L1 (table units; 0.02 is 1.3 px) next to the BC
 
 
 def vision_samples(suites: dict, flag: str = "--vision-steps") -> tuple:
-    """Every frame of the toy suites as (dataset, index, world of its task, stored state), and the set of
-    object kinds their scenes hold. `flag`: the stage that asks, named when a suite is not a toy one."""
+    """Every frame of the toy datasets (target suites, or auxiliary tasks) as (dataset, index, world of its task,
+    stored state), and the set of object kinds their scenes hold. `flag`: the stage that asks, named when a
+    dataset is not a toy one."""
     samples, worlds, kinds = [], {}, set()
+    aux_tasks = {t.name for t in toy_world.SUITES[toy_world.TOY_AUX]}  # an auxiliary dataset is one task
     for name, ds in suites.items():
-        if name not in toy_world.SUITES or name == toy_world.TOY_AUX:
-            raise TrainError(f"{flag}: {name} is not a toy target suite; stages 0 and 1 and the plan tokens learn from "
+        suite = toy_world.TOY_AUX if name in aux_tasks else name
+        if suite not in toy_world.SUITES or name == toy_world.TOY_AUX:
+            raise TrainError(f"{flag}: {name} is not a toy-world dataset; stages 0 and 1 and the plan tokens learn from "
                              "toy-world states (real models come pre-trained and emit actions alone: use --vision-steps 0 "
                              "--plan-tokens 0)")
-        tasks = {t.name: t for t in toy_world.SUITES[name]}
+        tasks = {t.name: t for t in toy_world.SUITES[suite]}
         first = 0
         for episode in ds.episodes:
             world = worlds.setdefault(episode.task, toy_world.ToyWorld(tasks[episode.task]))
@@ -419,8 +422,8 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
 def expert_plans(suites: dict, flag: str, n: int = 2) -> dict:
     """{suite: (N, n)}: for every frame, where the scripted expert heads from it (toy_world.ToyExpert.plan: the
     object to pick up, or the destination of the one held; n = 2), after the gripper's own position (n = 4), in
-    table units mapped to the bins' [-1, 1]. The plan tokens' labels (--plan-tokens), and stage 1's answer
-    (n = 2). `flag` is named when a suite is not a toy one."""
+    table units mapped to the bins' [-1, 1] (a bimanual task: the first arm's). The plan tokens' labels
+    (--plan-tokens), and stage 1's answer (n = 2). `flag` is named when a dataset is not a toy one."""
     samples, _ = vision_samples(suites, flag)
     plans = {name: np.zeros((len(ds), n), dtype=np.float32) for name, ds in suites.items()}
     for ds, index, world, state in samples:
@@ -428,6 +431,15 @@ def expert_plans(suites: dict, flag: str, n: int = 2) -> dict:
         target, _ = toy_world.ToyExpert.plan(world, 0)  # (2,) table units in [0, 1]
         plans[ds.name][index] = 2 * (target if n == 2 else np.concatenate([world.arm[0], target])) - 1
     return plans
+
+
+def plan_labels(cfg: TrainConfig, suites: dict, aux: dict) -> dict | None:
+    """The plan tokens' labels for every dataset the TargetBank draws from (SFT: the auxiliary tasks too), or
+    None without plan tokens."""
+    if not cfg.plan_tokens:
+        return None
+    targets = {**target_suites(cfg, suites), **({} if cfg.uses_mar else aux)}
+    return expert_plans(targets, "--plan-tokens", cfg.plan_tokens)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -622,8 +634,7 @@ def train(argv=None) -> dict:
         if rank == 0:
             print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder answers "
                   f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
-    # The plan tokens' labels, per frame of each target suite (toy world only)
-    plans = expert_plans(target_suites(cfg, suites), "--plan-tokens", cfg.plan_tokens) if cfg.plan_tokens else None
+    plans = plan_labels(cfg, suites, aux)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
@@ -664,7 +675,7 @@ def train(argv=None) -> dict:
             last_draw = refresh_context(model, context_bank)  # every K steps: new context pairs, new memory
         batch = target_bank.next_batch()
         px = model.preprocess(batch.images, train=cfg.image_aug, generator=generator)
-        plan = None if plans is None else np.stack([plans[n][i] for n, i in zip(batch.datasets, batch.indices)])  # (B, 2)
+        plan = None if plans is None else np.stack([plans[n][i] for n, i in zip(batch.datasets, batch.indices)])  # (B, n)
         ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask, plans=plan)
         with autocast:
             result = net(px, ids, mask, labels)

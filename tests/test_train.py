@@ -249,7 +249,7 @@ def test_the_toy_stages_and_plans_need_toy_suites(toy, tmp_path, capsys):
                         (["--vision-steps", "0", "--plan-tokens", "0", "--ground-steps", "2"], "--ground-steps")):
         assert train.main(libero + flags) == 2
         lines = capsys.readouterr().err.strip().splitlines()
-        assert len(lines) == 1 and f"{flag}: libero_goal is not a toy target suite" in lines[0]
+        assert len(lines) == 1 and f"{flag}: libero_goal is not a toy-world dataset" in lines[0]
         assert "--vision-steps 0 --plan-tokens 0" in lines[0]
     assert train.main(FAST + ["--data", str(toy), "--ground-steps", "2", "--out", str(tmp_path / "both")]) == 2
     line = capsys.readouterr().err.strip()
@@ -275,6 +275,19 @@ def test_plan_labels_are_where_each_batch_frame_heads(toy):
         world.set_state(ds.states(episode)[list(episode.frames).index(ds.frame_of[index])])
         target, _ = toy_world.ToyExpert.plan(world, 0)
         np.testing.assert_allclose(plans[name][index], 2 * np.concatenate([world.arm[0], target]) - 1, atol=1e-6)
+
+
+def test_every_dataset_a_batch_draws_from_has_plans(toy):
+    """train.plan_labels: SFT draws from the auxiliary tasks too (a side view, a bimanual task: its first arm's plan),
+    MetaVLA from the target suites only."""
+    for recipe in ("sft", "metavla"):
+        cfg = train.TrainConfig(data=str(toy), recipe=recipe, aux="1single+1bimanual", plan_tokens=4, context_fraction=0.5)
+        suites, aux = train.load_suites(cfg, tiny=True)
+        bank, _ = train.make_banks(cfg, suites, aux, 0, 1)
+        plans = train.plan_labels(cfg, suites, aux)
+        assert set(plans) == {d.name for d in bank.datasets}
+        assert all(p.shape == (len(suites.get(n) or aux[n]), 4) and np.all(np.abs(p) <= 1) for n, p in plans.items())
+    assert "toy_bimanual_threading" in train.plan_labels(dataclasses.replace(cfg, recipe="sft"), suites, aux)
 
 
 def test_a_tiny_run_names_its_plan_before_acting(toy, tmp_path):
