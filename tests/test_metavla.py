@@ -230,7 +230,7 @@ def test_plan_tokens_come_first_and_are_scored_apart(tiny):
         model.set_context(torch.randn(5, 128), torch.rand(5, 14), torch.ones(5, 14, dtype=torch.bool))
         out = model(torch.randn(1, 3, 64, 64), ids, mask, labels)
     full = model.expand_mask(labels, mv.IGNORE_INDEX)[0, 1:]
-    where = torch.nonzero(full != mv.IGNORE_INDEX)[:, 0]  # the 10 labelled positions, each predicted one before
+    where = torch.nonzero(full != mv.IGNORE_INDEX)[:, 0]  # (10,) logits[0, j] predicts full[j]: plan, action, EOS
     nll = -torch.log_softmax(out.logits[0, where], -1)[torch.arange(10), full[where]]
     assert out.plan_ce.item() == pytest.approx(nll[:2].mean().item(), rel=1e-5)
     assert out.ce.item() == pytest.approx(nll[2:].mean().item(), rel=1e-5)
