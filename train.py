@@ -9,7 +9,8 @@ One step (DESIGN.md, "One training step"):
      (no gradient) turns them into context pairs (x_C, y_C) and MAR's memory is rebuilt from them;
   2. the TargetBank yields a batch from all target suites at once (one model for every suite);
   3. images through the shared pipeline (train-time augmentation), prompts and actions into tokens;
-  4. MetaVLA.forward: loss = CE over action tokens + EOS (+ KL / |targets| with the stochastic path);
+  4. MetaVLA.forward: loss = CE over action tokens + EOS (+ KL / |targets| with the stochastic path; + the
+     plan's CE with --plan-tokens);
   5. AdamW at a constant learning rate, no clipping (OpenVLA's finetune.py).
 
 Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
@@ -416,7 +417,7 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
 # gripper's position, the objects' boxes, the next move. Here the decoder writes, as four action-bin tokens,
 # the gripper's x, y and the x, y it heads for (`--plan-tokens 4`), and the action tokens attend to them: the
 # action becomes a function of four numbers the decoder has just written, and each frame's plan is a label for
-# the position itself, also far from the target. Measured (README): with the plan, toy_goal went from 7 to 50
+# the position itself, also far from the target. Measured (README): with the plan, toy_goal went from 7 to 49
 # of 50 episodes in the tiny run's 3000 steps; the other suites still head for the wrong object.
 
 def expert_plans(suites: dict, flag: str, n: int = 2) -> dict:
@@ -461,9 +462,7 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     from tqdm import tqdm
 
     plans = expert_plans(suites, "--ground-steps")
-    names = list(suites)
-    sizes = np.array([len(suites[n]) for n in names])
-    starts = np.concatenate([[0], np.cumsum(sizes)])  # frames of all suites in one range
+    pool = [(name, i) for name, ds in suites.items() for i in range(len(ds))]  # every frame of every suite
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + 1)
@@ -473,14 +472,13 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     t0, window = time.time(), collections.deque(maxlen=50)
     bar = tqdm(range(cfg.ground_steps), desc="stage 1: grounding", disable=not show, dynamic_ncols=True)
     for step in bar:
-        picks = torch.randint(int(starts[-1]), (cfg.batch_size,), generator=generator).numpy()
-        which = np.searchsorted(starts, picks, side="right") - 1
+        picks = torch.randint(len(pool), (cfg.batch_size,), generator=generator).tolist()
         images, questions, answers = [], [], []
-        for k, i in zip(which, picks - starts[which]):
-            image, instruction, _, _ = suites[names[k]].load([i])
+        for name, i in (pool[p] for p in picks):
+            image, instruction, _, _ = suites[name].load([i])
             images.append(image[0])
             questions.append(instruction[0])
-            answers.append(plans[names[k]][i])
+            answers.append(plans[name][i])
         ids, mask, labels = model.tokenize(questions, np.stack(answers), template=GROUND_PROMPT)
         out = model(model.preprocess(np.stack(images)), ids, mask, labels, mar_vector=no_context)  # (B, T, V) logits
         out.loss.backward()
