@@ -125,10 +125,10 @@ class MetaVLAConfig:
     lora_rank: int = 0
     lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
     # Plan tokens (the tiny run's, toy world only; 0 = OpenVLA, which emits the action tokens alone): before
-    # the action the decoder names, as action-bin tokens in [-1, 1], where the gripper heads (2: target x, y) or
-    # where it is and where it heads (4: gripper x, y, target x, y), in the manner of embodied chain-of-thought
-    # (Zawalski et al. 2024, who add the gripper's position and the objects' boxes as text); the action tokens
-    # then attend to that answer.
+    # the action the decoder writes this many tokens, whose labels the caller supplies (train.py, "Plans": where
+    # the gripper is, the kind of object it heads for as a word piece, where that is, positions as action bins),
+    # in the manner of embodied chain-of-thought (Zawalski et al. 2024, who add the gripper's position and the
+    # objects' boxes as text); the action tokens then attend to that answer.
     plan_tokens: int = 0
 
     def __post_init__(self):
@@ -147,8 +147,8 @@ class MetaVLAConfig:
             raise ValueError(f"MetaVLAConfig: {self.n_bins} action bins do not fit below base_vocab {self.base_vocab}")
         if self.mar_y_width < self.action_dim:
             raise ValueError(f"MetaVLAConfig: mar_y_width {self.mar_y_width} is smaller than action_dim {self.action_dim}")
-        if self.plan_tokens not in (0, 2, 4):
-            raise ValueError(f"MetaVLAConfig: plan_tokens must be 0 (none), 2 (target x, y) or 4 (gripper x, y, target x, y), got {self.plan_tokens}")
+        if self.plan_tokens < 0:
+            raise ValueError(f"MetaVLAConfig: plan_tokens must be 0 (none) or more, got {self.plan_tokens}")
 
     @property
     def image_size(self) -> int:
@@ -245,10 +245,11 @@ class SentencePieceTokenizer:
         return self.sp.decode([int(i) for i in ids if i < self.vocab_size])
 
 
-def train_sentencepiece(lines, vocab_size: int) -> bytes:
+def train_sentencepiece(lines, vocab_size: int, symbols=()) -> bytes:
     """A BPE model with Llama-2's trainer settings (byte fallback, so any text encodes; identity normaliser;
     dummy prefix; split digits; <unk> 0, <s> 1, </s> 2, no pad piece) on `lines` -> the model's bytes.
-    `hard_vocab_limit=False`: a small corpus stops the trainer before `vocab_size` pieces. Deterministic."""
+    `hard_vocab_limit=False`: a small corpus stops the trainer before `vocab_size` pieces. Deterministic.
+    `symbols`: strings that always come out as one piece, spaces written as U+2581 ("\u2581red\u2581box")."""
     import io
 
     import sentencepiece as spm
@@ -259,7 +260,7 @@ def train_sentencepiece(lines, vocab_size: int) -> bytes:
         hard_vocab_limit=False, byte_fallback=True, split_digits=True, normalization_rule_name="identity",
         add_dummy_prefix=True, remove_extra_whitespaces=False, allow_whitespace_only_pieces=True,
         character_coverage=1.0, unk_id=0, bos_id=1, eos_id=2, pad_id=-1, num_threads=1, seed_sentencepiece_size=100000,
-        minloglevel=2)
+        minloglevel=2, user_defined_symbols=list(symbols))
     return buf.getvalue()
 
 
@@ -774,7 +775,7 @@ class MetaVLA(nn.Module):
 
         Labels cover exactly the action tokens and EOS (REFERENCE s.2); `action_mask` (B, A) marks the
         real dimensions of zero-padded actions (a 7-DoF sample in a batch that also holds 14-DoF ones).
-        With `config.plan_tokens` = n, `plans` (B, n) in [-1, 1] come first: [plan, action, EOS].
+        With `config.plan_tokens` = n, the plan's token ids `plans` (B, n) come first: [plan, action, EOS].
         """
         n_plan = self.config.plan_tokens
         if actions is not None and n_plan and (plans is None or np.shape(plans) != (len(instructions), n_plan)):
@@ -789,7 +790,7 @@ class MetaVLA(nn.Module):
             a = np.asarray(actions[i])
             if action_mask is not None:
                 a = a[np.asarray(action_mask[i], dtype=bool)]
-            plan = self.action_tokenizer.encode(np.asarray(plans[i])).tolist() if n_plan else []
+            plan = [int(t) for t in plans[i]] if n_plan else []
             tail = plan + self.action_tokenizer.encode(a).tolist() + [self.config.eos_id]
             rows.append(ids + tail)
             label_rows.append([IGNORE_INDEX] * len(ids) + tail)
@@ -901,8 +902,8 @@ class MetaVLA(nn.Module):
         """Greedy actions for a batch of observations: images uint8 (B, H, W, 3) upright (or one (H, W, 3))
         and instructions (a list, or one string). Returns un-normalised actions (B, A) (or (A,)) in the
         dataset's convention (LIBERO: gripper 1 = open, 0 = close; the environment adapter maps it back).
-        With plan tokens (config.plan_tokens = n) the plan is decoded first; `return_plan` also returns it,
-        (B, n) (or (n,)) in [-1, 1].
+        With plan tokens (config.plan_tokens = n) the plan is decoded first; `return_plan` also returns its
+        token ids, (B, n) (or (n,)).
 
         Prefill [BOS, patches, prompt] once, run MAR once on x_T, then decode the tokens with the KV cache.
         """
@@ -940,7 +941,7 @@ class MetaVLA(nn.Module):
         actions = unnormalize(self.action_tokenizer.decode(ids[:, n_plan:]), stats)
         if not return_plan:
             return actions[0] if single else actions
-        plans = self.action_tokenizer.decode(ids[:, :n_plan])  # (B, n_plan)
+        plans = ids[:, :n_plan]  # (B, n_plan)
         return (actions[0], plans[0]) if single else (actions, plans)
 
     def resolve_unnorm_key(self, unnorm_key=None) -> str:

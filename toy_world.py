@@ -762,7 +762,7 @@ class ToyExpert:
         w = getattr(env, "world", env)
         action = np.zeros(ACTION_DIM * w.n_arms)
         for k in range(w.n_arms):
-            target, grip = self.plan(w, k)
+            target, grip, _ = self.plan(w, k)
             a = action[ACTION_DIM * k:ACTION_DIM * (k + 1)]
             a[:2] = EXPERT_GAIN * (target - w.arm[k]) / MAX_STEP
             a[6] = grip
@@ -779,21 +779,23 @@ class ToyExpert:
 
     @staticmethod
     def plan(w: ToyWorld, k: int):
-        """-> (where arm k heads next (2,), its gripper command): the next unfinished subtask's object, or the
-        destination of the object it holds. Stage 1 of the tiny run asks the decoder for the first (train.py)."""
+        """-> (where arm k heads next (2,), its gripper command, the index of the object there or -1 for none):
+        the next unfinished subtask's object, or the destination of the object it holds; -1 when the arm stays
+        where it is (done, opening an empty closed gripper, or putting down what no subtask wants). The tiny
+        run's plan tokens name that object's kind and where it is (train.py, "Plans")."""
         mine = [s for s in w.task.subtasks if s[0] == k]
         if w.held[k] >= 0:
             sub = next((s for s in mine if s[1] == w.held[k]), None)
             if sub is None:  # holding something no subtask wants: put it down here
-                return w.arm[k], GRIP_OPEN
+                return w.arm[k], GRIP_OPEN, -1
             dest = w.pos[sub[2]]
             near = np.hypot(*(dest - w.arm[k])) <= EXPERT_CLOSE_RADIUS
-            return dest, GRIP_OPEN if near else GRIP_CLOSE
+            return dest, GRIP_OPEN if near else GRIP_CLOSE, sub[2]
         sub = next((s for s in mine if not w.satisfied(s)), None)
         if sub is None or w.closed[k]:  # done, or an empty closed gripper: open it first
-            return w.arm[k], GRIP_OPEN
+            return w.arm[k], GRIP_OPEN, -1
         obj = w.pos[sub[1]]
-        return obj, GRIP_CLOSE if np.hypot(*(obj - w.arm[k])) <= EXPERT_CLOSE_RADIUS else GRIP_OPEN
+        return obj, GRIP_CLOSE if np.hypot(*(obj - w.arm[k])) <= EXPERT_CLOSE_RADIUS else GRIP_OPEN, sub[1]
 
 
 def run_expert(env_or_world, expert: ToyExpert, limit: int, obs: dict | None = None) -> dict:

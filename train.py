@@ -15,11 +15,12 @@ One step (DESIGN.md, "One training step"):
 
 Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
 the paper's default; auxiliary tasks enter the *context bank* only), `metavla-stochastic` (+ latent path).
-A tiny run reads text in word pieces (`text_tokenizer`); before step 1, stage 0 pre-trains the vision tower on
-the toy world's state and freezes it (`--vision-steps`, `--freeze-vision`), the stand-in for OpenVLA's
-pre-trained towers; at every step the decoder first names its plan, where the gripper is and where it heads,
-then the action (`--plan-tokens 4`, section "Plans"). Stage 1 (`--ground-steps`, for models without plan
-tokens) asks the same question before the VLA steps instead.
+A tiny run reads text in word pieces (`text_tokenizer`, each object kind's name one piece); before step 1,
+stage 0 pre-trains the vision tower on the toy world's state (which patch each thing is in, where it is) and
+freezes it (`--vision-steps`, `--freeze-vision`), the stand-in for OpenVLA's pre-trained towers; at every step
+the decoder first names its plan, where the gripper is, the kind of object it heads for and where that is, then
+the action (`--plan-tokens 5`, section "Plans"). Stage 1 (`--ground-steps`, for models without plan tokens)
+asks where to go before the VLA steps instead.
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
 Checkpoints are the directory of DESIGN.md, written atomically; `--resume` restores optimiser, step, RNG
@@ -38,6 +39,7 @@ import sys
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -79,8 +81,8 @@ class TrainConfig:
     vision_batch_size: int = 64
     freeze_vision: bool = False  # keep the vision tower(s) fixed while the VLA trains
     ground_steps: int = 0  # stage 1, toy world only: the decoder answers "where should the gripper go?" (0 = none)
-    plan_tokens: int = 0  # toy world only: before each action the decoder names where the gripper heads (2: x, y), or
-    # where it is and where it heads (4: gripper x, y, target x, y); 0 = the action alone, as OpenVLA
+    plan_tokens: int = 0  # toy world only: before each action the decoder names its plan, PLAN_LAYOUTS[n] (5: gripper
+    # x, y, the kind of object it heads for, that object's x, y); 0 = the action alone, as OpenVLA
     filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (REFERENCE s.5)
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
@@ -93,8 +95,9 @@ class TrainConfig:
             raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
         if self.K < 1 or self.b_C < 1 or self.batch_size < 1 or self.vision_batch_size < 1:
             raise ValueError("--K, --b-C, --batch-size and --vision-batch-size must be positive")
-        if self.plan_tokens not in (0, 2, 4):
-            raise ValueError(f"--plan-tokens must be 0 (none), 2 (target x, y) or 4 (gripper x, y, target x, y), got {self.plan_tokens}")
+        if self.plan_tokens not in (0, *PLAN_LAYOUTS):
+            raise ValueError("--plan-tokens must be 0 (none), " + ", ".join(f"{n} ({what})" for n, what in PLAN_LAYOUTS.items())
+                             + f"; got {self.plan_tokens}")
         if self.plan_tokens and self.ground_steps:
             raise ValueError(f"--ground-steps {self.ground_steps} with --plan-tokens {self.plan_tokens}: stage 1 asks what the "
                              "plan tokens already answer at every VLA step; pass --ground-steps 0 (or --plan-tokens 0)")
@@ -156,14 +159,17 @@ def _add_flag(p, name, type_name, default):
         p.add_argument(flag, type=kind, default=None, help=f"(default {default})")
 
 
-TINY_TEXT_VOCAB = 512  # 3 specials + 256 bytes + 253 merges: every word of the toy instructions is one piece (480 suffice)
-# The tiny run's tower is pre-trained (stage 0) and then frozen. No image augmentation: the frozen tower reports
+# 3 specials + 256 bytes + 30 kind names and HERE_PIECE (section "Plans") + merges: every word of the toy
+# instructions is one piece, each kind's name too (501 suffice)
+TINY_TEXT_VOCAB = 512
+# The tiny run's tower is pre-trained (stage 0; 2000 steps: 71 of 200 episodes in a probe, 60 with 1000, 65 with
+# 3000, one seed each, README) and then frozen. No image augmentation: the frozen tower reports
 # absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
 # zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). The decoder names its plan
 # before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same.
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, K=200, b_C=16,
-                     log_every=25, eval_trials=5, vision_steps=1000, freeze_vision=True, image_aug=False,
-                     plan_tokens=4)
+                     log_every=25, eval_trials=5, vision_steps=2000, freeze_vision=True, image_aug=False,
+                     plan_tokens=5)
 
 
 def parse_args(argv=None):
@@ -267,7 +273,8 @@ def text_tokenizer(suites: dict, aux: dict) -> mv.SentencePieceTokenizer:
     instructions = {e.instruction.lower() for ds in [*suites.values(), *aux.values()] for e in ds.episodes}
     prompts = [template.format(text) for text in sorted(instructions) for template in (mv.PROMPT, GROUND_PROMPT)]
     lines = [line for prompt in prompts for line in prompt.split("\n")]
-    return mv.SentencePieceTokenizer(mv.train_sentencepiece(lines, TINY_TEXT_VOCAB))
+    symbols = [kind_piece(k.name) for k in toy_world.KINDS] + [HERE_PIECE]  # each kind's name one piece (Plans)
+    return mv.SentencePieceTokenizer(mv.train_sentencepiece(lines, TINY_TEXT_VOCAB, symbols))
 
 
 def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer=None) -> mv.MetaVLA:
@@ -390,57 +397,106 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
         out = head(model.patch_features(model.preprocess(images)))  # (B, P, 3K + 3)
         logits, xy_hat, look_logits = out[..., :K], out[..., K:3 * K].unflatten(-1, (K, 2)), out[..., 3 * K:]
         err = (xy_hat - xy).abs() * present[..., None]  # (B, P, K, 2), only where a thing is
-        loss = (F.binary_cross_entropy_with_logits(logits, present) + XY_WEIGHT * err.sum() / (2 * present.sum())
+        count = present.sum(1)  # (B, K): how many of each thing the frame shows (two bowls: 2)
+        shown = count > 0
+        # "Which patch is it in?", for each thing shown: a cross-entropy over the P patches (presence logits
+        # softmaxed across patches; two alike share the target). The per-patch BCE alone left most kinds' patches
+        # unfound: a rare kind is nearly as cheap "absent everywhere" as found. After 1000 steps its argmax patch
+        # was right for the white box in 8 % of frames, the gripper in 72 %; with this term in 89 and 99 % (README).
+        where = -(F.log_softmax(logits, dim=1) * present).sum(1) / count.clamp(min=1)  # (B, K)
+        loss = (F.binary_cross_entropy_with_logits(logits, present) + where[shown].mean()
+                + XY_WEIGHT * err.sum() / (2 * present.sum())
                 + F.cross_entropy(look_logits.flatten(0, 1), look.flatten(), ignore_index=mv.IGNORE_INDEX))
         loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
+        found = present.gather(1, logits.detach().argmax(1, keepdim=True)).squeeze(1)[shown]  # argmax patch right?
         pixels = err.detach() * frame  # table units -> frame px, mean per axis below
-        window.append((loss.item(), pixels[..., 0, :].sum().item() / (2 * present[..., 0].sum().item()),
+        window.append((loss.item(), found.mean().item(), pixels[..., 0, :].sum().item() / (2 * present[..., 0].sum().item()),
                        pixels[..., 1:, :].sum().item() / (2 * present[..., 1:].sum().item())))
         if (step + 1) % 25 == 0:
-            _, gripper_px, object_px = np.mean(window, axis=0)
-            bar.set_postfix(loss=f"{loss.item():.3f}", gripper_px=f"{gripper_px:.2f}", object_px=f"{object_px:.2f}")
+            _, found_share, gripper_px, object_px = np.mean(window, axis=0)
+            bar.set_postfix(loss=f"{loss.item():.3f}", found=f"{found_share:.0%}", gripper_px=f"{gripper_px:.2f}",
+                            object_px=f"{object_px:.2f}")
     bar.close()
-    _, gripper_px, object_px = np.mean(window, axis=0)
+    _, found_share, gripper_px, object_px = np.mean(window, axis=0)
     return {"vision_steps": cfg.vision_steps, "vision_seconds": round(time.time() - t0, 1),
+            "vision_found": round(float(found_share), 3),
             "vision_gripper_px": round(float(gripper_px), 2), "vision_object_px": round(float(object_px), 2)}
 
 
 # ----------------------------------------------------------------------------------------------------
-# Plans (toy world): where the gripper is and where it heads, named before each action
+# Plans (toy world): where the gripper is, what it heads for and where that is, named before each action
 #
 # After stage 0 the policy saw, but outside toy_goal (one fixed layout) it did not find the object its
 # instruction names (README, "How the tiny run learns to see and to find"). An action label says where
 # the target is only near it: farther away dx, dy saturate at +-1 and carry just the direction. Embodied
 # chain-of-thought training (Zawalski et al. 2024) has OpenVLA write grounded text before its action: the
-# gripper's position, the objects' boxes, the next move. Here the decoder writes, as four action-bin tokens,
-# the gripper's x, y and the x, y it heads for (`--plan-tokens 4`), and the action tokens attend to them: the
-# action becomes a function of four numbers the decoder has just written, and each frame's plan is a label for
-# the position itself, also far from the target. Measured (README): with the plan, toy_goal went from 7 to 49
-# of 50 episodes in the tiny run's 3000 steps; the other suites still head for the wrong object.
+# gripper's position, the objects' boxes, the next move. Here the decoder writes, before the action tokens, the
+# gripper's x, y, the kind of object it heads for and that object's x, y (`--plan-tokens 5`); the action tokens
+# attend to them. Positions are action bins; the kind is the word piece of its name, the same piece the
+# instruction holds (text_tokenizer makes every kind's name one piece), so the token that asks "where is the
+# red box?" of the patches is the red box's own. Each frame's plan is a label for the position itself, also far
+# from the target. Measured (README): with the plan, toy_goal went from 7 to 49 of 50 episodes in the tiny run's
+# 3000 steps; naming the kind as a word piece helped the other suites (PLAN_LAYOUTS' history there).
 
-def expert_plans(suites: dict, flag: str, n: int = 2) -> dict:
-    """{suite: (N, n)}: for every frame, where the scripted expert heads from it (toy_world.ToyExpert.plan: the
-    object to pick up, or the destination of the one held; n = 2), after the gripper's own position (n = 4), in
-    table units mapped to the bins' [-1, 1] (a bimanual task: the first arm's). The plan tokens' labels
-    (--plan-tokens), and stage 1's answer (n = 2). `flag` is named when a dataset is not a toy one."""
+HERE_PIECE = "<here>"  # the kind a plan names when the gripper's goal is where it already is (open first, or done)
+PLAN_LAYOUTS = {2: "target x, y", 4: "gripper x, y, target x, y", 5: "gripper x, y, kind, target x, y"}
+
+
+def kind_piece(name: str) -> str:
+    """A toy object kind's name as the one word piece the tiny tokenizer makes of it: 'red box' -> '\u2581red\u2581box'."""
+    return "\u2581" + name.replace(" ", "\u2581")
+
+
+class Plans(NamedTuple):
+    """One suite's plan labels, one row per frame (expert_plans)."""
+    gripper: np.ndarray  # (N, 2) the gripper's x, y, table units mapped to the bins' [-1, 1]
+    target: np.ndarray  # (N, 2) where it heads, the same units
+    kind: np.ndarray  # (N,) int64: the index in toy_world.KINDS of the object there, -1 when it stays where it is
+
+
+def expert_plans(suites: dict, flag: str) -> dict:
+    """{suite: Plans}: for every frame, the gripper's position and where the scripted expert heads from it
+    (toy_world.ToyExpert.plan: the object to pick up, or the destination of the one held), with that object's
+    kind; a bimanual task: its first arm's. The plan tokens' labels (plan_labels) and stage 1's answer (the
+    target). `flag` is named when a dataset is not a toy one."""
     samples, _ = vision_samples(suites, flag)
-    plans = {name: np.zeros((len(ds), n), dtype=np.float32) for name, ds in suites.items()}
+    plans = {name: Plans(np.zeros((len(ds), 2), np.float32), np.zeros((len(ds), 2), np.float32),
+                         np.zeros(len(ds), np.int64)) for name, ds in suites.items()}
     for ds, index, world, state in samples:
         world.set_state(state)
-        target, _ = toy_world.ToyExpert.plan(world, 0)  # (2,) table units in [0, 1]
-        plans[ds.name][index] = 2 * (target if n == 2 else np.concatenate([world.arm[0], target])) - 1
+        target, _, j = toy_world.ToyExpert.plan(world, 0)  # (2,) table units in [0, 1]
+        p = plans[ds.name]
+        p.gripper[index], p.target[index] = 2 * world.arm[0] - 1, 2 * target - 1
+        p.kind[index] = world.kinds[j] if j >= 0 else -1
     return plans
 
 
-def plan_labels(cfg: TrainConfig, suites: dict, aux: dict) -> dict | None:
-    """The plan tokens' labels for every dataset the TargetBank draws from (SFT: the auxiliary tasks too), or
-    None without plan tokens."""
+def plan_ids(model: mv.MetaVLA, plans: Plans, n: int) -> np.ndarray:  # -> (N, n) int64
+    """Frames' plans as the token ids the decoder writes (PLAN_LAYOUTS[n]): positions as action bins, the kind as
+    the word piece of its name (HERE_PIECE for none)."""
+    bins = model.action_tokenizer.encode  # (N, 2) in [-1, 1] -> (N, 2) action ids
+    if n == 2:
+        return bins(plans.target)
+    if n == 4:
+        return np.concatenate([bins(plans.gripper), bins(plans.target)], axis=1)
+    names = [kind_piece(k.name) for k in toy_world.KINDS] + [HERE_PIECE]  # kind -1 picks the last
+    sp = getattr(model.tokenizer, "sp", None)  # SentencePiece; a byte tokenizer has no word pieces
+    pieces = np.array([sp.piece_to_id(name) for name in names]) if sp else None
+    if pieces is None or np.any(pieces == sp.unk_id()):
+        raise TrainError("--plan-tokens 5 names object kinds by the tiny tokenizer's word pieces (train.text_tokenizer), "
+                         "which this model's tokenizer lacks; use --plan-tokens 4")
+    return np.concatenate([bins(plans.gripper), pieces[plans.kind][:, None], bins(plans.target)], axis=1)
+
+
+def plan_labels(cfg: TrainConfig, suites: dict, aux: dict, model: mv.MetaVLA) -> dict | None:
+    """{dataset: (N, n) token ids}: the plan tokens' labels for every dataset the TargetBank draws from (SFT: the
+    auxiliary tasks too), or None without plan tokens."""
     if not cfg.plan_tokens:
         return None
     targets = {**target_suites(cfg, suites), **({} if cfg.uses_mar else aux)}
-    return expert_plans(targets, "--plan-tokens", cfg.plan_tokens)
+    return {name: plan_ids(model, p, cfg.plan_tokens) for name, p in expert_plans(targets, "--plan-tokens").items()}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -461,7 +517,7 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     context yet and is bypassed. -> the last 50 steps' mean position error, in frame pixels."""
     from tqdm import tqdm
 
-    plans = expert_plans(suites, "--ground-steps")
+    answers_of = {name: p.target for name, p in expert_plans(suites, "--ground-steps").items()}  # (N, 2) each
     pool = [(name, i) for name, ds in suites.items() for i in range(len(ds))]  # every frame of every suite
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -478,7 +534,7 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
             image, instruction, _, _ = suites[name].load([i])
             images.append(image[0])
             questions.append(instruction[0])
-            answers.append(plans[name][i])
+            answers.append(answers_of[name][i])
         ids, mask, labels = model.tokenize(questions, np.stack(answers), template=GROUND_PROMPT)
         out = model(model.preprocess(np.stack(images)), ids, mask, labels, mar_vector=no_context)  # (B, T, V) logits
         out.loss.backward()
@@ -622,9 +678,10 @@ def train(argv=None) -> dict:
     if cfg.vision_steps and not resume:  # a resumed run reads the pre-trained tower from its checkpoint
         stages = pretrain_vision(model, target_suites(cfg, suites), cfg, show=rank == 0)
         if rank == 0:
-            print(f"stage 0: {cfg.vision_steps} vision steps in {stages['vision_seconds']:.0f} s; the tower places the "
-                  f"gripper within {stages['vision_gripper_px']} px and objects within {stages['vision_object_px']} px "
-                  "(mean error per axis)", file=sys.stderr)
+            print(f"stage 0: {cfg.vision_steps} vision steps in {stages['vision_seconds']:.0f} s; the tower finds the patch "
+                  f"of {stages['vision_found']:.0%} of the things shown and places the gripper within "
+                  f"{stages['vision_gripper_px']} px, objects within {stages['vision_object_px']} px (mean error per axis)",
+                  file=sys.stderr)
     if cfg.freeze_vision:
         model.towers.requires_grad_(False)
     if cfg.ground_steps and not resume:
@@ -632,7 +689,7 @@ def train(argv=None) -> dict:
         if rank == 0:
             print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder answers "
                   f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
-    plans = plan_labels(cfg, suites, aux)
+    plans = plan_labels(cfg, suites, aux, model)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation

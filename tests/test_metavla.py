@@ -214,16 +214,19 @@ def test_metrics_on_a_hand_built_example():
 
 
 def test_plan_tokens_come_first_and_are_scored_apart(tiny):
-    """config.plan_tokens: the labels are [plan x, plan y, action, EOS]; the plan's CE is its own term, and the
-    imitation loss, accuracy and L1 are the action's alone, as without a plan; MAR's y_T holds the action only."""
+    """config.plan_tokens: the labels are [plan, action, EOS], the plan's tokens as given (here an action bin and a
+    text token); the plan's CE is its own term, and the imitation loss, accuracy and L1 are the action's alone, as
+    without a plan; MAR's y_T holds the action only."""
     torch.manual_seed(0)
     model = mv.MetaVLA(mv.MetaVLAConfig.tiny(plan_tokens=2, mar=True)).eval()
-    actions, plans = np.array([[0.1, -0.2, 0.3, 0.0, 0.5, -1.0, 1.0]]), np.array([[-0.5, 0.25]])
+    at = model.action_tokenizer
+    actions = np.array([[0.1, -0.2, 0.3, 0.0, 0.5, -1.0, 1.0]])
+    plans = np.array([[at.encode(np.array([-0.5]))[0], model.tokenizer.encode("r")[0]]])  # (1, 2) token ids
     with pytest.raises(ValueError, match=r"plan_tokens 2.*\(1, 2\)"):
         model.tokenize(["open the drawer"], actions)
     ids, mask, labels = model.tokenize(["open the drawer"], actions, plans=plans)
-    at, n = model.action_tokenizer, int(mask[0].sum())
-    tail = at.encode(plans[0]).tolist() + at.encode(actions[0]).tolist() + [model.config.eos_id]
+    n = int(mask[0].sum())
+    tail = plans[0].tolist() + at.encode(actions[0]).tolist() + [model.config.eos_id]
     assert labels[0, n - 10:n].tolist() == tail and (labels[0, :n - 10] == mv.IGNORE_INDEX).all()
     with torch.no_grad():
         model.mar_head.weight.normal_()  # MAR's output reaches the logits
@@ -243,8 +246,8 @@ def test_plan_tokens_come_first_and_are_scored_apart(tiny):
 
 
 def test_predict_action_decodes_the_plan_first(tiny):
-    """With plan tokens the greedy decoder names the plan, then the action follows from it: the first action
-    token is the argmax after prompt + plan."""
+    """With plan tokens the greedy decoder names the plan (its token ids come back), then the action follows from
+    it: the first action token is the argmax after prompt + plan."""
     torch.manual_seed(1)
     model = mv.MetaVLA(mv.MetaVLAConfig.tiny(plan_tokens=2)).eval()
     model.dataset_statistics = tiny.dataset_statistics  # q01 -1, q99 1: dx comes back as it is
@@ -253,7 +256,7 @@ def test_predict_action_decodes_the_plan_first(tiny):
     assert action.shape == (7,) and plan.shape == (2,)
     at = model.action_tokenizer
     ids, mask, _ = model.tokenize(["put the bowl on the plate"])
-    ids = torch.cat([ids, torch.as_tensor(at.encode(plan))[None]], dim=1)
+    ids = torch.cat([ids, torch.as_tensor(plan)[None]], dim=1)
     with torch.no_grad():
         logits = model(model.preprocess(image[None]), ids, torch.ones_like(ids)).logits
     assert action[0] == pytest.approx(float(at.decode(logits[0, -1].argmax()[None])[0]))

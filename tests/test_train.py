@@ -21,7 +21,7 @@ import train
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--tiny", "--batch-size", "4", "--K", "2", "--b-C", "2", "--eval-trials", "0", "--log-every", "1",
         "--context-fraction", "0.5",  # 2 demos per task: one target, one context
-        "--vision-steps", "2", "--vision-batch-size", "4"]  # --tiny: plan tokens (4), no stage 1
+        "--vision-steps", "2", "--vision-batch-size", "4"]  # --tiny: plan tokens (5), no stage 1
 
 
 @pytest.fixture(scope="module")
@@ -172,7 +172,8 @@ def test_a_short_tiny_run_learns(toy, tmp_path):
 
 
 def test_stage_0_learns_where_things_are(toy):
-    """The tower's pre-training on the toy states: its position errors fall well below a fresh tower's."""
+    """The tower's pre-training on the toy states: it finds the patch of more of the things shown, and its
+    position errors fall well below a fresh tower's."""
     cfg = train.TrainConfig(data=str(toy), vision_batch_size=16, lr=1e-3)
     suites, _ = train.load_suites(cfg, tiny=True)
     errors = []
@@ -180,6 +181,7 @@ def test_stage_0_learns_where_things_are(toy):
         torch.manual_seed(0)
         model = mv.MetaVLA(mv.MetaVLAConfig.tiny())
         errors.append(train.pretrain_vision(model, suites, dataclasses.replace(cfg, vision_steps=steps), show=False))
+    assert errors[1]["vision_found"] > errors[0]["vision_found"] + 0.2
     assert errors[1]["vision_gripper_px"] < 0.5 * errors[0]["vision_gripper_px"]
     assert errors[1]["vision_object_px"] < 0.5 * errors[0]["vision_object_px"]
 
@@ -197,18 +199,22 @@ def test_stage_1_learns_where_the_gripper_should_go(toy):
 
 
 def test_grounding_answers_are_where_the_expert_heads():
-    """toy_world.ToyExpert.plan, stage 1's answer: the object to pick while the gripper is empty, then the
-    destination of the object it holds; the expert's dx, dy point there."""
+    """toy_world.ToyExpert.plan, the plan's and stage 1's answer: the object to pick while the gripper is empty,
+    then the destination of the object it holds (with its index), none while an empty gripper is closed; the
+    expert's dx, dy point there."""
     task = data.toy_benchmark("toy_object").get_task(0)  # put the red box (object 1) in the basket (object 0)
     world = toy_world.ToyWorld(task)
     world.set_state(toy_world.sample_state(task, np.random.default_rng(0)))
-    target, _ = toy_world.ToyExpert.plan(world, 0)
-    assert np.array_equal(target, world.pos[1])
+    target, _, j = toy_world.ToyExpert.plan(world, 0)
+    assert np.array_equal(target, world.pos[1]) and j == 1
     action = toy_world.ToyExpert().act(world)
     assert np.all(np.sign(action[:2]) == np.sign(np.round(world.pos[1] - world.arm[0], 3)))
-    world.arm[0], world.closed[0], world.held[0] = world.pos[1], True, 1
-    target, _ = toy_world.ToyExpert.plan(world, 0)
-    assert np.array_equal(target, world.pos[0])
+    world.closed[0] = True  # closed on nothing: open where it is
+    target, grip, j = toy_world.ToyExpert.plan(world, 0)
+    assert np.array_equal(target, world.arm[0]) and grip == toy_world.GRIP_OPEN and j == -1
+    world.arm[0], world.held[0] = world.pos[1], 1
+    target, _, j = toy_world.ToyExpert.plan(world, 0)
+    assert np.array_equal(target, world.pos[0]) and j == 0
 
 
 def test_the_tiny_run_reads_text_in_word_pieces(toy, tmp_path):
@@ -253,17 +259,17 @@ def test_the_toy_stages_and_plans_need_toy_suites(toy, tmp_path, capsys):
         assert "--vision-steps 0 --plan-tokens 0" in lines[0]
     assert train.main(FAST + ["--data", str(toy), "--ground-steps", "2", "--out", str(tmp_path / "both")]) == 2
     line = capsys.readouterr().err.strip()
-    assert "--ground-steps 2 with --plan-tokens 4" in line and "\n" not in line
+    assert "--ground-steps 2 with --plan-tokens 5" in line and "\n" not in line
     assert train.main(libero + ["--vision-steps", "0", "--plan-tokens", "0", "--max-steps", "1"]) == 0
 
 
 def test_plan_labels_are_where_each_batch_frame_heads(toy):
-    """train.expert_plans via Batch.indices: each sample's plan is the gripper's position and the expert's next
-    target in its own frame's state (the batch's actions and images are that frame's too)."""
+    """train.expert_plans via Batch.indices: each sample's plan is the gripper's position, the expert's next
+    target and its kind in its own frame's state (the batch's actions and images are that frame's too)."""
     cfg = train.TrainConfig(data=str(toy), batch_size=16, context_fraction=0.5)
     suites, aux = train.load_suites(cfg, tiny=True)
     bank, _ = train.make_banks(cfg, suites, aux, 0, 1)
-    plans = train.expert_plans(suites, "--plan-tokens", 4)
+    plans = train.expert_plans(suites, "--plan-tokens")
     batch = bank.next_batch()
     for i, (name, index) in enumerate(zip(batch.datasets, batch.indices)):
         ds = suites[name]
@@ -273,37 +279,61 @@ def test_plan_labels_are_where_each_batch_frame_heads(toy):
         episode = ds.episodes[ds.episode_of[index]]
         world = toy_world.ToyWorld(next(t for t in toy_world.SUITES[name] if t.name == episode.task))
         world.set_state(ds.states(episode)[list(episode.frames).index(ds.frame_of[index])])
-        target, _ = toy_world.ToyExpert.plan(world, 0)
-        np.testing.assert_allclose(plans[name][index], 2 * np.concatenate([world.arm[0], target]) - 1, atol=1e-6)
+        target, _, j = toy_world.ToyExpert.plan(world, 0)
+        p = plans[name]
+        np.testing.assert_allclose(p.gripper[index], 2 * world.arm[0] - 1, atol=1e-6)
+        np.testing.assert_allclose(p.target[index], 2 * target - 1, atol=1e-6)
+        assert p.kind[index] == (world.kinds[j] if j >= 0 else -1)
 
 
 def test_every_dataset_a_batch_draws_from_has_plans(toy):
     """train.plan_labels: SFT draws from the auxiliary tasks too (a side view, a bimanual task: its first arm's plan),
     MetaVLA from the target suites only."""
     for recipe in ("sft", "metavla"):
-        cfg = train.TrainConfig(data=str(toy), recipe=recipe, aux="1single+1bimanual", plan_tokens=4, context_fraction=0.5)
+        cfg = train.TrainConfig(data=str(toy), recipe=recipe, aux="1single+1bimanual", plan_tokens=5, context_fraction=0.5)
         suites, aux = train.load_suites(cfg, tiny=True)
         bank, _ = train.make_banks(cfg, suites, aux, 0, 1)
-        plans = train.plan_labels(cfg, suites, aux)
+        model = train.build_model(cfg, True, {}, "cpu", train.text_tokenizer(suites, aux))
+        plans = train.plan_labels(cfg, suites, aux, model)
         assert set(plans) == {d.name for d in bank.datasets}
-        assert all(p.shape == (len(suites.get(n) or aux[n]), 4) and np.all(np.abs(p) <= 1) for n, p in plans.items())
-    assert "toy_bimanual_threading" in train.plan_labels(dataclasses.replace(cfg, recipe="sft"), suites, aux)
+        assert all(p.shape == (len(suites.get(n) or aux[n]), 5) for n, p in plans.items())
+    assert "toy_bimanual_threading" in train.plan_labels(dataclasses.replace(cfg, recipe="sft"), suites, aux, model)
 
 
 def test_a_tiny_run_names_its_plan_before_acting(toy, tmp_path):
-    """--plan-tokens 4 (the tiny default): the checkpoint decodes gripper x, y and target x, y, then the action;
-    the plan's loss is logged beside the imitation loss."""
+    """--plan-tokens 5 (the tiny default): the checkpoint decodes five plan tokens (gripper x, y, kind, target x, y),
+    then the action; the plan's loss is logged beside the imitation loss."""
     ckpt = run(toy, tmp_path, "--max-steps", "2")
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert all(r["plan_loss"] > 0 for r in rows)
     model = mv.MetaVLA.from_pretrained(ckpt)
-    assert model.config.plan_tokens == 4
+    assert model.config.plan_tokens == 5
     image = np.zeros((64, 64, 3), np.uint8)
     action, plan = model.predict_action(image, "put the red box in the basket", unnorm_key="toy_object", return_plan=True)
-    assert action.shape == (7,) and plan.shape == (4,) and np.all(np.abs(plan) <= 1)
+    assert action.shape == (7,) and plan.shape == (5,) and np.all((0 <= plan) & (plan < model.config.llm.vocab_size))
     plain = run(toy, tmp_path / "plain", "--plan-tokens", "0", "--max-steps", "1")
     assert "plan_loss" not in (tmp_path / "plain" / "metrics.jsonl").read_text()
     assert mv.MetaVLA.from_pretrained(plain).config.plan_tokens == 0
+
+
+def test_a_plan_names_the_kind_by_the_instructions_own_word_piece(toy):
+    """The tiny tokenizer makes each kind's name one piece, and plan_ids writes that piece between the positions:
+    the object to pick (the red box), the destination once it is held (the basket), HERE_PIECE when the gripper
+    stays where it is. A tokenizer without these pieces is refused in one line."""
+    cfg = train.TrainConfig(data=str(toy), plan_tokens=5)
+    suites, aux = train.load_suites(cfg, tiny=True)
+    tokenizer = train.text_tokenizer(suites, aux)
+    model = train.build_model(cfg, True, {}, "cpu", tokenizer)
+    red_box, basket, here = (tokenizer.sp.piece_to_id(p) for p in (train.kind_piece("red box"), train.kind_piece("basket"),
+                                                                     train.HERE_PIECE))
+    assert {red_box, basket} <= set(mv.prompt_ids(tokenizer, "put the red box in the basket"))
+    kind = np.array([toy_world.KIND_ID["red box"], toy_world.KIND_ID["basket"], -1])
+    plans = train.Plans(np.zeros((3, 2), np.float32), np.full((3, 2), 0.5, np.float32), kind)
+    ids = train.plan_ids(model, plans, 5)  # (3, 5)
+    assert ids[:, 2].tolist() == [red_box, basket, here] and here != tokenizer.sp.unk_id()
+    assert np.array_equal(ids[:, [0, 1, 3, 4]], model.action_tokenizer.encode(np.array([[0, 0, 0.5, 0.5]] * 3)))
+    with pytest.raises(train.TrainError, match="--plan-tokens 4"):
+        train.plan_ids(mv.MetaVLA(mv.MetaVLAConfig.tiny()), plans, 5)  # a byte tokenizer
 
 
 def test_real_auxiliary_data_directory_joins_the_context_bank(toy, tmp_path):
