@@ -774,6 +774,8 @@ def train(argv=None) -> dict:
               f"imitation loss {last['imitation_loss']:.3f}, L1 {last['l1_loss']:.4f}\n"
               f"checkpoint {ckpt}\ncurves {out / 'curves.png'}", file=sys.stderr)
         if cfg.eval_trials:
+            if start < cfg.max_steps:  # new weights: results an earlier run left in OUT (same flags) are not theirs
+                (out / "eval_results.jsonl").unlink(missing_ok=True)
             summary.update(closed_loop(ckpt, sorted(target_suites(cfg, suites)), cfg, device, out))
     if world > 1:
         torch.distributed.destroy_process_group()

@@ -367,7 +367,16 @@ def test_closed_loop_evaluation_after_training(toy, tmp_path, capsys):
     assert code == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(summary["per_suite"]) == set(data.TOY_SUITES) and 0.0 <= summary["success_rate"] <= 1.0
-    assert len((tmp_path / "eval_results.jsonl").read_text().splitlines()) == 40  # one trial of each of 40 tasks
+    results = tmp_path / "eval_results.jsonl"
+    assert len(results.read_text().splitlines()) == 40  # one trial of each of 40 tasks
+    # Training again into the same OUT writes new weights: the old results (here made all successes) must not
+    # stand in for theirs, as evaluate.py's resume would otherwise take them.
+    lines = [json.loads(line) for line in results.read_text().splitlines()]
+    results.write_text("".join(json.dumps({**r, "success": True}) + "\n" for r in lines))
+    assert train.main(FAST + ["--data", str(toy), "--out", str(tmp_path), "--max-steps", "1", "--eval-trials", "1",
+                              "--json"]) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert again["success_rate"] == summary["success_rate"] < 1.0
     code = train.main(FAST + ["--data", str(toy), "--out", str(tmp_path / "each"), "--max-steps", "1", "--eval-trials",
                               "1", "--each", "toy_goal", "--json"])
     assert code == 0
