@@ -1,6 +1,6 @@
 """data.py: everything the model learns from, on its way from disk to a training batch.
 
-    python data.py --make-toy DIR [--demos-per-task N]    # toy demos as LIBERO HDF5 (default 50 per task)
+    python data.py --make-toy DIR [--demos-per-task N]    # toy demos as LIBERO HDF5 (default 100 per task)
     python data.py --stats DIR [DIR ...] [--filter-noops]  # dataset_statistics.json content of suites
 
 Read top to bottom:
@@ -43,7 +43,8 @@ import torch
 import torch.nn.functional as F
 
 from toy_world import (  # re-exported: the toy world is part of data.py's API (CONTRACT)
-    ACTION_DIM, DEMO_GRIP_FLIP, DEMO_NOISE, N_INIT_STATES, TOY_AUX, TOY_IMAGE_SIZE, TOY_SUITES, TOY_WORLD_VERSION,
+    ACTION_DIM, DEMO_GRIP_FLIP, DEMO_NOISE, N_INIT_STATES, TOY_AUX, TOY_DEMOS_PER_TASK, TOY_IMAGE_SIZE, TOY_SUITES,
+    TOY_WORLD_VERSION,
     ToyEnv, ToyExpert, aux_tasks, max_steps, run_expert, sample_state, task_seed, toy_benchmark)
 
 __all__ = [  # the public API (CONTRACT.md), toy world names included
@@ -281,7 +282,7 @@ def _toy_demo(record: dict) -> dict:
             "rewards": rewards, "dones": rewards.copy()}
 
 
-def make_toy_demos(out_dir, n_per_task: int = 50, aux: bool = True, progress: bool = True) -> None:
+def make_toy_demos(out_dir, n_per_task: int = TOY_DEMOS_PER_TASK, aux: bool = True, progress: bool = True) -> None:
     """Expert demos of every toy task as LIBERO-layout HDF5: out_dir/<suite>/<task>_demo.hdf5 and
     out_dir/toy_aux/<task>_demo.hdf5. Demo layouts are fresh random ones (seeded per task), not the 50
     evaluation initial states, as in LIBERO."""
@@ -842,7 +843,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--make-toy", metavar="DIR", help="write toy demos (LIBERO HDF5) under DIR")
-    p.add_argument("--demos-per-task", type=int, default=50, help="demos per toy task (default 50, as LIBERO)")
+    p.add_argument("--demos-per-task", type=int, default=TOY_DEMOS_PER_TASK,
+                   help=f"demos per toy task (default {TOY_DEMOS_PER_TASK}; LIBERO has 50)")
     p.add_argument("--no-aux", action="store_true", help="skip the auxiliary tasks")
     p.add_argument("--stats", nargs="+", metavar="DIR", help="print dataset statistics (JSON) of LIBERO suites")
     p.add_argument("--filter-noops", action="store_true", help="with --stats: drop no-op actions first")

@@ -54,7 +54,12 @@ TOY_SUITES = ("toy_spatial", "toy_object", "toy_goal", "toy_long")
 TOY_AUX = "toy_aux"  # the auxiliary tasks as one pseudo-suite (make_toy_demos writes them to toy_aux/)
 # Written next to the demos (VERSION) and checked before cached demos are reused; bumped whenever the demos
 # would change. 2: DART demos, close radius 0.04 (see the expert's constants below). 3: DART on the gripper too.
-TOY_WORLD_VERSION = 3
+# 4: 100 demos per task.
+TOY_WORLD_VERSION = 4
+# Demos per task: twice LIBERO's 50. The tiny policy's plan missed the target in twice as many held-out demo
+# frames as trained ones with 50 (it learns layouts by heart); with 100 the tiny run went from 76 to 101 of 200
+# episodes (--seed 7; 90 and 78 with --seed 8; README). The first 50 are the same as before.
+TOY_DEMOS_PER_TASK = 100
 N_INIT_STATES = 50  # LIBERO ships 50 initial states per task (REFERENCE s.5)
 ACTION_DIM = 7  # [dx, dy, dz, dax, day, daz, grip] per arm, LIBERO's OSC_POSE delta layout (REFERENCE s.5)
 GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0  # LIBERO's gripper convention on disk and in env actions (REFERENCE s.1)

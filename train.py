@@ -438,7 +438,8 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
 # instruction holds (text_tokenizer makes every kind's name one piece), so the token that asks "where is the
 # red box?" of the patches is the red box's own. Each frame's plan is a label for the position itself, also far
 # from the target. Measured (README): with the plan, toy_goal went from 7 to 49 of 50 episodes in the tiny run's
-# 3000 steps; naming the kind as a word piece helped the other suites (PLAN_LAYOUTS' history there).
+# 3000 steps; with the kind's word piece (and stage 0's "which patch?") the other three suites from 1 to 43 of 150.
+# The kind as an action bin instead did no better than no kind: the ordinal rows make neighbouring bins alike.
 
 HERE_PIECE = "<here>"  # the kind a plan names when the gripper's goal is where it already is (open first, or done)
 PLAN_LAYOUTS = {2: "target x, y", 4: "gripper x, y, target x, y", 5: "gripper x, y, kind, target x, y"}
