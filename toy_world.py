@@ -56,9 +56,9 @@ TOY_AUX = "toy_aux"  # the auxiliary tasks as one pseudo-suite (make_toy_demos w
 # would change. 2: DART demos, close radius 0.04 (see the expert's constants below). 3: DART on the gripper too.
 # 4: 100 demos per task.
 TOY_WORLD_VERSION = 4
-# Demos per task: twice LIBERO's 50. The tiny policy's plan missed the target in twice as many held-out demo
-# frames as trained ones with 50 (it learns layouts by heart); with 100 the tiny run went from 76 to 101 of 200
-# episodes (--seed 7; 90 and 78 with --seed 8; README). The first 50 are the same as before.
+# Demos per task: twice LIBERO's 50. With 50 the tiny policy's plan missed the target in twice as many held-out
+# demo frames as trained ones (it learns layouts by heart). Probes of the tiny run's setting, 50 -> 100 demos:
+# 76 -> 101 of 200 episodes with --seed 7, 90 -> 78 with --seed 8 (README). The first 50 are the same as before.
 TOY_DEMOS_PER_TASK = 100
 N_INIT_STATES = 50  # LIBERO ships 50 initial states per task (REFERENCE s.5)
 ACTION_DIM = 7  # [dx, dy, dz, dax, day, daz, grip] per arm, LIBERO's OSC_POSE delta layout (REFERENCE s.5)
