@@ -632,20 +632,21 @@ def rollout_cost(sizes: Sizes, hw: dict) -> list:
 
 
 def train_step_fn(model: mv.MetaVLA, batch: int, seed: int = 0):
-    """One step of train.py's loop on a fixed batch: preprocess (with augmentation), tokenize, forward,
-    backward, AdamW."""
+    """One step of train.py's loop on a fixed batch: preprocess (with augmentation), tokenize, forward (the LM
+    head at labelled positions), backward, fused AdamW."""
     rng = np.random.default_rng(seed)
     images = random_images(batch, model.config.image_size, seed)
     instructions = [INSTRUCTION] * batch
     actions = rng.uniform(-1, 1, (batch, ACTION_DIM)).astype(np.float32)
-    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3, weight_decay=0.01)
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3, weight_decay=0.01,
+                                  fused=True)  # train.adamw's
     generator = torch.Generator().manual_seed(seed)
     model.train()
 
     def step():
         px = model.preprocess(images, train=True, generator=generator)
         ids, mask, labels = model.tokenize(instructions, actions)
-        model(px, ids, mask, labels).loss.backward()
+        model(px, ids, mask, labels, all_logits=False).loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
     return step

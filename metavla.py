@@ -853,10 +853,14 @@ class MetaVLA(nn.Module):
         self.context = (x_C.detach().to(w.device, w.dtype), y_C.detach().to(w.device, w.dtype), y_mask.to(w.device).bool())
         self._memory = None
 
-    def forward(self, pixel_values, input_ids, attention_mask=None, labels=None, mar_vector=None) -> VLAOutput:
+    def forward(self, pixel_values, input_ids, attention_mask=None, labels=None, mar_vector=None,
+                all_logits: bool = True) -> VLAOutput:
         """Logits over the multimodal sequence; with labels also the loss and OpenVLA's metrics.
 
         `mar_vector` (B, dm) overrides MAR's output (the hook): logits = W h + W_m m at every position.
+        `all_logits=False` (training, with labels): the LM head runs only at the positions that predict a
+        label (13 of the tiny run's ~56) and `logits` is None; the loss and metrics are the same numbers.
+        The LM head over every position and its backward were about a tenth of a tiny training step.
         """
         B, T = input_ids.shape
         if attention_mask is None:
@@ -871,17 +875,26 @@ class MetaVLA(nn.Module):
         else:
             query = mask.sum(1) - 1
         x_T = h[torch.arange(B, device=h.device), query]  # (B, C)
-        logits = self.llm.lm_head(h)
         kl = None
         if mar_vector is None and self.mar is not None:
             y_T, y_T_mask = (self.label_actions(full_labels) if full_labels is not None else (None, None))
             mar_vector, kl = self.mar_vector(x_T, y_T, y_T_mask)
-        if mar_vector is not None:
-            logits = logits + self.mar_head(mar_vector)[:, None, :]  # W_m m is the same at every position
+        bias = None if mar_vector is None else self.mar_head(mar_vector)  # (B, V): W_m m, the same at every position
+        logits = None
+        if all_logits or full_labels is None:
+            logits = self.llm.lm_head(h) if bias is None else self.llm.lm_head(h) + bias[:, None, :]
         out = VLAOutput(logits=logits, kl=kl, x_T=x_T)
         if full_labels is not None:
-            out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = imitation_metrics(
-                logits, full_labels, self.action_tokenizer, self.config.plan_tokens)
+            target = full_labels[:, 1:]  # position t predicts token t + 1
+            labelled = target != IGNORE_INDEX  # (B, T' - 1)
+            if logits is not None:
+                rows = logits[:, :-1][labelled]  # (N, V)
+            else:
+                rows = self.llm.lm_head(h[:, :-1][labelled])
+                if bias is not None:
+                    rows = rows + bias[labelled.nonzero()[:, 0]]
+            out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = labelled_metrics(
+                rows, target, self.action_tokenizer, self.config.plan_tokens)
             out.loss = out.ce + (0.0 if out.plan_ce is None else out.plan_ce) + (0.0 if kl is None else kl)
         return out
 
@@ -1019,18 +1032,25 @@ def imitation_metrics(logits, labels, action_tokenizer: ActionTokenizer, n_plan:
     L1 over action tokens only (ids above `begin_id`, EOS excluded), L1 between decoded bin centres.
     logits (B, T, V) and labels (B, T) are aligned with the input: position t predicts token t + 1.
     With `n_plan` plan tokens before the action: their CE apart (else None), and no plan token in the others."""
-    logits, target = logits[:, :-1], labels[:, 1:]
+    target = labels[:, 1:]
+    return labelled_metrics(logits[:, :-1][target != IGNORE_INDEX], target, action_tokenizer, n_plan)
+
+
+def labelled_metrics(rows, target, action_tokenizer: ActionTokenizer, n_plan: int = 0):
+    """`imitation_metrics` from the logits of the labelled positions only: rows (N, V), one per
+    labelled entry of target (B, T) in row-major order (`logits[target != IGNORE_INDEX]`)."""
     labelled = target != IGNORE_INDEX
-    nll = F.cross_entropy(logits[labelled].float(), target[labelled], reduction="none")  # (N,) per labelled token
+    goal = target[labelled]  # (N,)
+    nll = F.cross_entropy(rows.float(), goal, reduction="none")  # (N,) per labelled token
     plan = plan_positions(target, n_plan)[labelled]  # (N,)
     ce = nll[~plan].mean()
     plan_ce = nll[plan].mean() if n_plan else None
     with torch.no_grad():
-        pred = logits.argmax(-1)
-        is_action = action_positions(target, action_tokenizer, n_plan)
-        accuracy = (pred[is_action] == target[is_action]).float().mean()
+        is_action = action_positions(target, action_tokenizer, n_plan)[labelled]  # (N,)
+        pred, want = rows[is_action].argmax(-1), goal[is_action]
+        accuracy = (pred == want).float().mean()
         decode = action_tokenizer.decode_torch
-        l1 = (decode(pred[is_action]) - decode(target[is_action])).abs().mean()
+        l1 = (decode(pred) - decode(want)).abs().mean()
     return ce, accuracy, l1, plan_ce
 
 

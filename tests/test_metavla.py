@@ -245,6 +245,37 @@ def test_plan_tokens_come_first_and_are_scored_apart(tiny):
     np.testing.assert_allclose(y[0, :7].numpy(), at.decode(at.encode(actions[0])), atol=1e-6)
 
 
+def test_training_logits_at_labelled_positions_only_give_the_same_loss_and_gradients():
+    """forward(all_logits=False), train.py's step: the LM head runs at the labelled positions only. Two prompts of
+    different lengths (right padding moves the labels), a plan and MAR's bias: the loss, every metric and every
+    gradient match the full-logits forward."""
+    torch.manual_seed(0)
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(plan_tokens=2, mar=True)).train()
+    with torch.no_grad():
+        model.mar_head.weight.normal_()
+    model.set_context(torch.randn(5, 128), torch.rand(5, 14), torch.ones(5, 14, dtype=torch.bool))
+    actions = np.random.default_rng(0).uniform(-1, 1, (2, 7))
+    plans = np.array([[300, 400], [350, 17]])
+    ids, mask, labels = model.tokenize(["open the drawer", "put the black bowl on the plate"], actions, plans=plans)
+    assert mask[0].sum() < mask[1].sum()
+    px = torch.randn(2, 3, 64, 64)
+    outs, grads = [], []
+    for all_logits in (True, False):
+        out = model(px, ids, mask, labels, all_logits=all_logits)
+        out.loss.backward()
+        outs.append(out)
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+        model.zero_grad(set_to_none=True)
+    full, part = outs
+    assert part.logits is None and full.logits is not None
+    for name in ("loss", "ce", "plan_ce", "action_accuracy", "l1_loss", "kl"):
+        if getattr(full, name) is not None:
+            torch.testing.assert_close(getattr(part, name), getattr(full, name), rtol=1e-5, atol=1e-6)
+    assert grads[0].keys() == grads[1].keys() and "llm.lm_head.weight" in grads[0] and "mar_head.weight" in grads[0]
+    for n in grads[0]:
+        torch.testing.assert_close(grads[1][n], grads[0][n], rtol=1e-4, atol=1e-6, msg=n)
+
+
 def test_predict_action_decodes_the_plan_first(tiny):
     """With plan tokens the greedy decoder names the plan (its token ids come back), then the action follows from
     it: the first action token is the argmax after prompt + plan."""
