@@ -11,7 +11,8 @@ One step (DESIGN.md, "One training step"):
   3. images through the shared pipeline (train-time augmentation), prompts and actions into tokens;
   4. MetaVLA.forward: loss = CE over action tokens + EOS (+ KL / |targets| with the stochastic path; + the
      plan's CE with --plan-tokens);
-  5. AdamW at a constant learning rate, no clipping (OpenVLA's finetune.py).
+  5. AdamW at a constant learning rate, no clipping (OpenVLA's finetune.py); `--cooldown c` takes the lr
+     linearly to 0 over the last c of the steps (the tiny run's 0.25).
 
 Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
 the paper's default; auxiliary tasks enter the *context bank* only), `metavla-stochastic` (+ latent path).
@@ -20,7 +21,8 @@ stage 0 pre-trains the vision tower on the toy world's state (which patch each t
 freezes it (`--vision-steps`, `--freeze-vision`), the stand-in for OpenVLA's pre-trained towers; at every step
 the decoder first names its plan, where the gripper is, the kind of object it heads for and where that is, then
 the action (`--plan-tokens 5`, section "Plans"). Stage 1 (`--ground-steps`, for models without plan tokens)
-asks where to go before the VLA steps instead.
+asks where to go before the VLA steps instead. The step computes the LM head only where a label is
+(`MetaVLA.forward(all_logits=False)`), and the tiny run's closed loop steps a suite's episodes together.
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
 Checkpoints are the directory of DESIGN.md, written atomically; `--resume` restores optimiser, step, RNG
@@ -69,6 +71,7 @@ class TrainConfig:
     max_steps: int = 75_000  # paper: 75K steps for every MetaVLA variant
     batch_size: int = 16  # per device; paper: 16 x 8 GPUs = 128
     lr: float = 5e-4  # OpenVLA finetune.py / paper table of hyperparameters, constant
+    cooldown: float = 0.0  # share of the VLA steps at the end over which the lr falls linearly to 0 (0 = constant)
     weight_decay: float = 0.01  # torch's AdamW default, which OpenVLA keeps
     lora_rank: int = 0  # 0 = train every weight; paper: 32
     lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
@@ -103,6 +106,8 @@ class TrainConfig:
                              "plan tokens already answer at every VLA step; pass --ground-steps 0 (or --plan-tokens 0)")
         if self.vision_steps < 0 or self.ground_steps < 0:
             raise ValueError(f"--vision-steps and --ground-steps must be 0 or more, got {self.vision_steps}, {self.ground_steps}")
+        if not 0.0 <= self.cooldown <= 1.0:
+            raise ValueError(f"--cooldown must be a share of the steps in [0, 1], got {self.cooldown}")
         if not 0.0 < self.context_fraction < 1.0:
             raise ValueError(f"--context-fraction must be in (0, 1), got {self.context_fraction}")
         data.aux_tasks(self.aux)  # raises on an unknown --aux setting
@@ -166,8 +171,11 @@ TINY_TEXT_VOCAB = 512
 # 3000, one seed each, README) and then frozen. No image augmentation: the frozen tower reports
 # absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
 # zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). The decoder names its plan
-# before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same.
-TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, K=200, b_C=16,
+# before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same. 4000 VLA steps, the lr
+# cooled down to 0 over the last quarter: OpenVLA keeps its lr constant, but the tiny run stops far from converged
+# (it sees each frame about once), and the cooldown lowers the loss it stops at. Probes (one thread, README):
+# 98 and 92 of 200 episodes (seeds 7, 8) at a constant lr, 113 and 114 with the cooldown.
+TINY_DEFAULTS = dict(out="runs/tiny", max_steps=4000, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
                      log_every=25, eval_trials=5, vision_steps=2000, freeze_vision=True, image_aug=False,
                      plan_tokens=5)
 
@@ -305,6 +313,22 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
     return model
 
 
+def adamw(params: list, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW at a constant lr (REFERENCE s.4) in torch's fused kernel: the same update rule in one pass over all
+    tensors, not a dozen small ops per tensor (equal up to float rounding; the tiny VLA step's optimiser took
+    7.0 ms, now 2.4 ms, 2 CPU threads)."""
+    return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """The VLA loop's lr at `step`: constant (OpenVLA), or with --cooldown c constant until the last c of
+    the steps, then linearly down to 0 (the cooldown of a warmup-stable-decay schedule)."""
+    start = cfg.max_steps * (1.0 - cfg.cooldown)
+    if step < start:
+        return cfg.lr
+    return cfg.lr * (cfg.max_steps - step) / (cfg.max_steps - start)
+
+
 @torch.no_grad()
 def refresh_context(model: mv.MetaVLA, bank, chunk: int = 64) -> dict:
     """Encode the bank's next draw with the current backbone: x_C (Nc, C) and y_C (Nc, 14) + mask.
@@ -380,8 +404,7 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
     grid, K = c.image_size // c.towers[0].patch_size, len(slots)
     device = model.llm.lm_head.weight.device
     head = nn.Linear(c.towers[0].dim, 3 * K + len(toy_world.LOOKS)).to(device)  # presence, x y, look per patch
-    optimizer = torch.optim.AdamW(list(model.towers.parameters()) + list(head.parameters()), lr=cfg.lr,
-                                  weight_decay=cfg.weight_decay)
+    optimizer = adamw(list(model.towers.parameters()) + list(head.parameters()), cfg)
     generator = torch.Generator().manual_seed(cfg.seed)
     t0, window = time.time(), collections.deque(maxlen=50)  # (loss, gripper px, object px) of recent steps
     bar = tqdm(range(cfg.vision_steps), desc="stage 0: vision", disable=not show, dynamic_ncols=True)
@@ -521,7 +544,7 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     answers_of = {name: p.target for name, p in expert_plans(suites, "--ground-steps").items()}  # (N, 2) each
     pool = [(name, i) for name, ds in suites.items() for i in range(len(ds))]  # every frame of every suite
     trainable = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer = adamw(trainable, cfg)
     generator = torch.Generator().manual_seed(cfg.seed + 1)
     device = model.llm.lm_head.weight.device
     frame = next(iter(suites.values())).image_shape[0]
@@ -692,7 +715,7 @@ def train(argv=None) -> dict:
                   f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
     plans = plan_labels(cfg, suites, aux, model)
     trainable = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer = adamw(trainable, cfg)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
     start, last_draw = 0, None
     if resume:
@@ -729,17 +752,20 @@ def train(argv=None) -> dict:
     for step in bar:
         if context_bank is not None and context_bank.due(step):
             last_draw = refresh_context(model, context_bank)  # every K steps: new context pairs, new memory
+        lr = lr_at(cfg, step)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
         batch = target_bank.next_batch()
         px = model.preprocess(batch.images, train=cfg.image_aug, generator=generator)
         plan = None if plans is None else np.stack([plans[n][i] for n, i in zip(batch.datasets, batch.indices)])  # (B, n)
         ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask, plans=plan)
         with autocast:
-            result = net(px, ids, mask, labels)
+            result = net(px, ids, mask, labels, all_logits=False)  # the LM head at labelled positions only
         result.loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         row = {"loss": result.loss.item(), "imitation_loss": result.ce.item(),
-               "action_accuracy": result.action_accuracy.item(), "l1_loss": result.l1_loss.item()}
+               "action_accuracy": result.action_accuracy.item(), "l1_loss": result.l1_loss.item(), "lr": lr}
         if result.kl is not None:
             row["kl"] = result.kl.item()
         if result.plan_ce is not None:
@@ -791,8 +817,12 @@ def closed_loop(ckpt: Path, suites: list, cfg: TrainConfig, device, out: Path) -
     toy = [s for s in suites if s.startswith("toy_")]
     if not toy:
         return {}
+    # Toy environments are cheap: a suite's episodes all step together, one batched policy call per step (the
+    # default of 10 suits LIBERO's simulators; measured here: toy_spatial + toy_long in 21 s against 36 s).
+    batch = max(len(toy_world.SUITES[s]) for s in toy) * cfg.eval_trials
     result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", ",".join(toy), "--trials", str(cfg.eval_trials),
-                                "--results", str(out / "eval_results.jsonl"), "--device", str(device)])
+                                "--envs-per-worker", str(batch), "--results", str(out / "eval_results.jsonl"),
+                                "--device", str(device)])
     return {"success_rate": result["success_rate"],
             "per_suite": {k: v["success_rate"] for k, v in result["suites"].items()}}
 

@@ -127,6 +127,7 @@ def test_two_gloo_processes_train_together(toy, tmp_path):
     (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
     (["--each", "toy_kitchen"], "--each toy_kitchen: not a suite"),
     (["--aux", "3single", "--aux-data", "/tmp"], "--aux 3single and --aux-data /tmp: give one"),
+    (["--cooldown", "1.5"], "--cooldown must be a share of the steps in [0, 1], got 1.5"),
 ])
 def test_bad_input_fails_in_one_line(toy, tmp_path, flags, message):
     flags = flags if "--data" in flags else ["--data", str(toy), *flags]
@@ -169,6 +170,21 @@ def test_a_short_tiny_run_learns(toy, tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["imitation_loss"] < rows[0]["imitation_loss"] - 1.0
     assert rows[-1]["action_accuracy"] > rows[0]["action_accuracy"]
+
+
+def test_cooldown_takes_the_lr_linearly_to_zero_over_the_last_steps(toy, tmp_path):
+    """--cooldown c: the lr stays at --lr until the last c of the steps, then falls linearly towards 0; 0 keeps it
+    constant (OpenVLA's). The optimiser gets it at every step (metrics.jsonl logs it), and a resumed run goes on
+    along the same schedule."""
+    constant = train.TrainConfig(max_steps=100, lr=1e-3)
+    assert {train.lr_at(constant, s) for s in range(100)} == {1e-3}
+    cfg = train.TrainConfig(max_steps=100, lr=1e-3, cooldown=0.2)
+    assert [train.lr_at(cfg, s) for s in (0, 79, 80)] == [1e-3] * 3
+    assert train.lr_at(cfg, 90) == pytest.approx(5e-4) and train.lr_at(cfg, 99) == pytest.approx(5e-5)
+    run(toy, tmp_path, "--max-steps", "2", "--cooldown", "0.5")
+    assert train.main(["--resume", str(tmp_path), "--max-steps", "8"]) == 0  # on along an 8-step run's schedule
+    lrs = [json.loads(line)["lr"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert lrs == pytest.approx([1e-3] * 5 + [7.5e-4, 5e-4, 2.5e-4])  # --tiny's lr 1e-3
 
 
 def test_stage_0_learns_where_things_are(toy):
