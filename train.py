@@ -314,9 +314,9 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
 
 
 def adamw(params: list, cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW at a constant lr (REFERENCE s.4) in torch's fused kernel: the same update rule in one pass over all
-    tensors, not a dozen small ops per tensor (equal up to float rounding; the tiny VLA step's optimiser took
-    7.0 ms, now 2.4 ms, 2 CPU threads)."""
+    """AdamW at --lr (REFERENCE s.4; the VLA loop sets each step's lr, `lr_at`) in torch's fused kernel: the
+    same update rule in one pass over all tensors, not a dozen small ops per tensor (equal up to float rounding;
+    the tiny VLA step's optimiser took 7.0 ms, now 2.4 ms, 2 CPU threads)."""
     return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
 
 
