@@ -173,8 +173,8 @@ TINY_TEXT_VOCAB = 512
 # zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). The decoder names its plan
 # before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same. 4000 VLA steps, the lr
 # cooled down to 0 over the last quarter: OpenVLA keeps its lr constant, but the tiny run stops far from converged
-# (it sees each frame about once), and the cooldown lowers the loss it stops at. Probes (one thread, README):
-# 98 and 92 of 200 episodes (seeds 7, 8) at a constant lr, 113 and 114 with the cooldown.
+# (4000 x 32 samples: 1.35 passes over its 94,810 target frames), and the cooldown lowers the loss it stops at.
+# Probes (one thread, README): 98 and 92 of 200 episodes (seeds 7, 8) at a constant lr, 113 and 114 with it.
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=4000, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
                      log_every=25, eval_trials=5, vision_steps=2000, freeze_vision=True, image_aug=False,
                      plan_tokens=5)
