@@ -882,7 +882,9 @@ class MetaVLA(nn.Module):
         bias = None if mar_vector is None else self.mar_head(mar_vector)  # (B, V): W_m m, the same at every position
         logits = None
         if all_logits or full_labels is None:
-            logits = self.llm.lm_head(h) if bias is None else self.llm.lm_head(h) + bias[:, None, :]
+            logits = self.llm.lm_head(h)  # (B, T', V)
+            if bias is not None:
+                logits = logits + bias[:, None, :]
         out = VLAOutput(logits=logits, kl=kl, x_T=x_T)
         if full_labels is not None:
             target = full_labels[:, 1:]  # position t predicts token t + 1
