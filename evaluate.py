@@ -14,7 +14,8 @@ Read top to bottom:
      `MetaVLA.predict_action`, `ExpertPolicy` around the toy world's scripted expert
   5. the rollout loop: a worker steps its B environments in lock step, one batched policy call per step;
      an exception in the simulator or the policy becomes an error record, never a crash
-  6. results: one JSON line per finished episode (resume = skip the lines already there), videos and
+  6. results: one JSON line per finished episode (resume = skip the lines already there, if the same
+     options and the same checkpoint files recorded them), videos and
      frame grids, the success table and the --json summary
   7. workers (multiprocessing spawn, each with its own simulator and model copy) and the command line
 
@@ -354,11 +355,27 @@ class RunSpec:
     video_dir: str | None = None
     video_trials: int = 1
     threads: int | None = None
+    weights: str | None = None  # weights_stamp(checkpoint)
 
     def run_fields(self, suite: str) -> dict:
         """What a result line records about the run, so that a resume cannot mix runs."""
-        return {"policy": self.policy, "checkpoint": self.checkpoint, "wrong_instruction": self.wrong_instruction,
-                "seed": self.seed, "max_steps": episode_limit(suite, self.max_steps)}
+        return {"policy": self.policy, "checkpoint": self.checkpoint, "weights": self.weights,
+                "wrong_instruction": self.wrong_instruction, "seed": self.seed,
+                "max_steps": episode_limit(suite, self.max_steps)}
+
+
+def weights_stamp(checkpoint: str) -> str:
+    """A short hash of the names, sizes, inodes and modification times of a checkpoint directory's files. A
+    retrained checkpoint written to the same path (train.py writes a new directory and renames it) gets a
+    new stamp, so a resume does not count the old weights' episodes as the new ones'. Reading 15 GB of
+    weights to hash their bytes would cost minutes; the stat of each file costs nothing."""
+    import hashlib
+
+    listing = []
+    for p in sorted(p for p in Path(checkpoint).rglob("*") if p.is_file()):
+        st = p.stat()
+        listing.append((str(p.relative_to(checkpoint)), st.st_size, st.st_ino, st.st_mtime_ns))
+    return hashlib.sha1(json.dumps(listing).encode()).hexdigest()[:12]
 
 
 @dataclass
@@ -762,7 +779,8 @@ def evaluate(argv=None) -> dict:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     threads = max(1, (os.cpu_count() or 1) // args.workers) if args.workers > 1 else None
     spec = RunSpec(args.policy, checkpoint, device, args.seed, args.max_steps, args.wrong_instruction, args.unnorm_key,
-                   args.envs_per_worker, args.video_dir, args.video_trials, threads)
+                   args.envs_per_worker, args.video_dir, args.video_trials, threads,
+                   weights=checkpoint and weights_stamp(checkpoint))
     episodes = [(s, t, k) for s in suites for t in tasks[s] for k in range(args.trials)]
     results = Path(args.results) if args.results else default_results_path(args, args.suite)
     expected = {ep: spec.run_fields(ep[0]) for ep in episodes}

@@ -269,6 +269,31 @@ def test_tiny_vla_on_toy_world_with_video(tiny_checkpoint, tmp_path, capsys):
                            "--trials", "1", "--results", str(tmp_path / "r2.jsonl")])
 
 
+def test_resume_refuses_the_results_of_other_weights_at_the_same_path(tmp_path, capsys):
+    """A checkpoint retrained into the same directory: the old results file is another run's (one line), and
+    nothing in it is lost."""
+    import torch
+    from metavla import MetaVLA, MetaVLAConfig
+
+    ckpt, results = tmp_path / "ckpt", tmp_path / "r.jsonl"
+    model = MetaVLA(MetaVLAConfig.tiny(center_crop=True))
+    model.dataset_statistics = {"toy_spatial": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]},
+                                                "num_transitions": 1, "num_trajectories": 1}}
+    model.save_pretrained(ckpt)
+    argv = ["--checkpoint", ckpt, "--suite", "toy_spatial", "--tasks", 0, "--trials", 1, "--max-steps", 2,
+            "--results", results]
+    assert run_cli(argv, capsys)[0] == 0
+    recorded = results.read_text()
+    assert json.loads(recorded)["weights"] == evaluate.weights_stamp(str(ckpt))
+    assert run_cli(argv, capsys)[0] == 0 and results.read_text() == recorded  # the same weights: resumed
+    with torch.no_grad():
+        model.llm.lm_head.weight.add_(1.0)
+    model.save_pretrained(ckpt)  # new weights, same path
+    rc, _, err, _ = run_cli(argv, capsys)
+    assert rc == 2 and "recorded with weights=" in err and err.count("\n") == 1
+    assert results.read_text() == recorded
+
+
 def test_broken_checkpoint_is_one_line(tmp_path, capsys):
     (tmp_path / "ckpt").mkdir()
     (tmp_path / "ckpt" / "config.json").write_text("{}")
