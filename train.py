@@ -12,7 +12,7 @@ One step (DESIGN.md, "One training step"):
   4. MetaVLA.forward: loss = CE over action tokens + EOS (+ KL / |targets| with the stochastic path; + the
      plan's CE with --plan-tokens);
   5. AdamW at a constant learning rate, no clipping (OpenVLA's finetune.py); `--cooldown c` takes the lr
-     linearly to 0 over the last c of the steps (the tiny run's 0.25).
+     linearly to 0 over the last c of the steps, of stages 0 and 1 as of the VLA loop (the tiny run's 0.25).
 
 Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
 the paper's default; auxiliary tasks enter the *context bank* only), `metavla-stochastic` (+ latent path).
@@ -71,7 +71,7 @@ class TrainConfig:
     max_steps: int = 75_000  # paper: 75K steps for every MetaVLA variant
     batch_size: int = 16  # per device; paper: 16 x 8 GPUs = 128
     lr: float = 5e-4  # OpenVLA finetune.py / paper table of hyperparameters, constant
-    cooldown: float = 0.0  # share of the VLA steps at the end over which the lr falls linearly to 0 (0 = constant)
+    cooldown: float = 0.0  # share of the steps at the end (of stage 0, 1 and the VLA loop) over which the lr falls linearly to 0
     weight_decay: float = 0.01  # torch's AdamW default, which OpenVLA keeps
     lora_rank: int = 0  # 0 = train every weight; paper: 32
     lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
@@ -167,16 +167,17 @@ def _add_flag(p, name, type_name, default):
 # 3 specials + 256 bytes + 30 kind names and HERE_PIECE (section "Plans") + merges: every word of the toy
 # instructions is one piece, each kind's name too (501 suffice)
 TINY_TEXT_VOCAB = 512
-# The tiny run's tower is pre-trained (stage 0; 2000 steps: 71 of 200 episodes in a probe, 60 with 1000, 65 with
-# 3000, one seed each, README) and then frozen. No image augmentation: the frozen tower reports
+# The tiny run's tower is pre-trained (stage 0) and then frozen. No image augmentation: the frozen tower reports
 # absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
 # zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). The decoder names its plan
-# before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same. 4000 VLA steps, the lr
-# cooled down to 0 over the last quarter: OpenVLA keeps its lr constant, but the tiny run stops far from converged
-# (4000 x 32 samples: 1.35 passes over its 94,810 target frames), and the cooldown lowers the loss it stops at.
-# Probes (one thread, README): 98 and 92 of 200 episodes (seeds 7, 8) at a constant lr, 113 and 114 with it.
-TINY_DEFAULTS = dict(out="runs/tiny", max_steps=4000, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
-                     log_every=25, eval_trials=5, vision_steps=2000, freeze_vision=True, image_aug=False,
+# before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same. The lr cools down to 0
+# over the last quarter of each stage: OpenVLA keeps its lr constant, but the tiny run stops far from converged
+# (3500 x 32 samples: 1.18 passes over its 94,810 target frames), and the cooldown lowers the loss it stops at.
+# The step counts are the ten minutes' (README, "Ten minutes"): 1000 stage-0 steps place things within 1.17 px,
+# where 2000 at a constant lr left 1.62 px; 3500 VLA steps took 8 min 26 s in all on 2 cores, 4000 took 10 min 38 s.
+# Probes (README): 95 and 110 of 200 episodes (seeds 7, 8, one thread); the run itself 94.
+TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3500, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
+                     log_every=25, eval_trials=5, vision_steps=1000, freeze_vision=True, image_aug=False,
                      plan_tokens=5)
 
 
@@ -320,13 +321,21 @@ def adamw(params: list, cfg: TrainConfig) -> torch.optim.AdamW:
     return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
 
 
-def lr_at(cfg: TrainConfig, step: int) -> float:
-    """The VLA loop's lr at `step`: constant (OpenVLA), or with --cooldown c constant until the last c of
-    the steps, then linearly down to 0 (the cooldown of a warmup-stable-decay schedule)."""
-    start = cfg.max_steps * (1.0 - cfg.cooldown)
+def lr_at(cfg: TrainConfig, step: int, steps: int | None = None) -> float:
+    """The lr at `step` of a loop of `steps` (the VLA loop's --max-steps by default; stages 0 and 1 pass their
+    own): constant (OpenVLA), or with --cooldown c constant until the last c of the steps, then linearly down
+    to 0 (the cooldown of a warmup-stable-decay schedule)."""
+    steps = cfg.max_steps if steps is None else steps
+    start = steps * (1.0 - cfg.cooldown)
     if step < start:
         return cfg.lr
-    return cfg.lr * (cfg.max_steps - step) / (cfg.max_steps - start)
+    return cfg.lr * (steps - step) / (steps - start)
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> float:
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    return lr
 
 
 @torch.no_grad()
@@ -409,6 +418,7 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
     t0, window = time.time(), collections.deque(maxlen=50)  # (loss, gripper px, object px) of recent steps
     bar = tqdm(range(cfg.vision_steps), desc="stage 0: vision", disable=not show, dynamic_ncols=True)
     for step in bar:
+        set_lr(optimizer, lr_at(cfg, step, cfg.vision_steps))
         picks = [samples[i] for i in torch.randint(len(samples), (cfg.vision_batch_size,), generator=generator)]
         images = np.stack([ds.load([i])[0][0] for ds, i, _, _ in picks])  # (B, H, W, 3) upright
         targets = []
@@ -552,6 +562,7 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     t0, window = time.time(), collections.deque(maxlen=50)
     bar = tqdm(range(cfg.ground_steps), desc="stage 1: grounding", disable=not show, dynamic_ncols=True)
     for step in bar:
+        set_lr(optimizer, lr_at(cfg, step, cfg.ground_steps))
         picks = torch.randint(len(pool), (cfg.batch_size,), generator=generator).tolist()
         images, questions, answers = [], [], []
         for name, i in (pool[p] for p in picks):
@@ -752,9 +763,7 @@ def train(argv=None) -> dict:
     for step in bar:
         if context_bank is not None and context_bank.due(step):
             last_draw = refresh_context(model, context_bank)  # every K steps: new context pairs, new memory
-        lr = lr_at(cfg, step)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
+        lr = set_lr(optimizer, lr_at(cfg, step))
         batch = target_bank.next_batch()
         px = model.preprocess(batch.images, train=cfg.image_aug, generator=generator)
         plan = None if plans is None else np.stack([plans[n][i] for n, i in zip(batch.datasets, batch.indices)])  # (B, n)

@@ -187,6 +187,22 @@ def test_cooldown_takes_the_lr_linearly_to_zero_over_the_last_steps(toy, tmp_pat
     assert lrs == pytest.approx([1e-3] * 5 + [7.5e-4, 5e-4, 2.5e-4])  # --tiny's lr 1e-3
 
 
+def test_cooldown_applies_to_stage_0_over_its_own_steps(toy, monkeypatch):
+    """Stage 0 follows the same schedule over --vision-steps (not --max-steps): the lr each AdamW step used."""
+    used = []
+
+    def recording_adamw(params, cfg):
+        optimizer = torch.optim.AdamW(params, lr=cfg.lr)
+        optimizer.register_step_pre_hook(lambda opt, args, kwargs: used.append(opt.param_groups[0]["lr"]))
+        return optimizer
+
+    monkeypatch.setattr(train, "adamw", recording_adamw)
+    cfg = train.TrainConfig(data=str(toy), vision_batch_size=4, lr=1e-3, vision_steps=4, max_steps=100, cooldown=0.5)
+    suites, _ = train.load_suites(cfg, tiny=True)
+    train.pretrain_vision(mv.MetaVLA(mv.MetaVLAConfig.tiny()), suites, cfg, show=False)
+    assert used == pytest.approx([1e-3, 1e-3, 1e-3, 5e-4])
+
+
 def test_stage_0_learns_where_things_are(toy):
     """The tower's pre-training on the toy states: it finds the patch of more of the things shown, and its
     position errors fall well below a fresh tower's."""
