@@ -71,7 +71,7 @@ class TrainConfig:
     max_steps: int = 75_000  # paper: 75K steps for every MetaVLA variant
     batch_size: int = 16  # per device; paper: 16 x 8 GPUs = 128
     lr: float = 5e-4  # OpenVLA finetune.py / paper table of hyperparameters, constant
-    cooldown: float = 0.0  # share of the steps at the end (of stage 0, 1 and the VLA loop) over which the lr falls linearly to 0
+    cooldown: float = 0.0  # share of each loop's steps (stages 0, 1, VLA) at its end: lr linearly to 0
     weight_decay: float = 0.01  # torch's AdamW default, which OpenVLA keeps
     lora_rank: int = 0  # 0 = train every weight; paper: 32
     lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
@@ -174,7 +174,8 @@ TINY_TEXT_VOCAB = 512
 # over the last quarter of each stage: OpenVLA keeps its lr constant, but the tiny run stops far from converged
 # (3500 x 32 samples: 1.18 passes over its 94,810 target frames), and the cooldown lowers the loss it stops at.
 # The step counts are the ten minutes' (README, "Ten minutes"): 1000 stage-0 steps place things within 1.17 px,
-# where 2000 at a constant lr left 1.62 px; 3500 VLA steps took 8 min 26 s in all on 2 cores, 4000 took 10 min 38 s.
+# where 2000 at a constant lr left 1.62 px; 3500 VLA steps took 8 min 26 s in all on 2 cores (11 min 31 s an hour
+# later, the cores a third slower), 4000 took 10 min 38 s.
 # Probes (README): 95 and 110 of 200 episodes (seeds 7, 8, one thread); the run itself 94.
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3500, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
                      log_every=25, eval_trials=5, vision_steps=1000, freeze_vision=True, image_aug=False,
