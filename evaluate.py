@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import io
 import json
 import math
@@ -369,8 +370,6 @@ def weights_stamp(checkpoint: str) -> str:
     retrained checkpoint written to the same path (train.py writes a new directory and renames it) gets a
     new stamp, so a resume does not count the old weights' episodes as the new ones'. Reading 15 GB of
     weights to hash their bytes would cost minutes; the stat of each file costs nothing."""
-    import hashlib
-
     listing = []
     for p in sorted(p for p in Path(checkpoint).rglob("*") if p.is_file()):
         st = p.stat()
@@ -780,7 +779,7 @@ def evaluate(argv=None) -> dict:
     threads = max(1, (os.cpu_count() or 1) // args.workers) if args.workers > 1 else None
     spec = RunSpec(args.policy, checkpoint, device, args.seed, args.max_steps, args.wrong_instruction, args.unnorm_key,
                    args.envs_per_worker, args.video_dir, args.video_trials, threads,
-                   weights=checkpoint and weights_stamp(checkpoint))
+                   weights=weights_stamp(checkpoint) if checkpoint else None)
     episodes = [(s, t, k) for s in suites for t in tasks[s] for k in range(args.trials)]
     results = Path(args.results) if args.results else default_results_path(args, args.suite)
     expected = {ep: spec.run_fields(ep[0]) for ep in episodes}

@@ -887,16 +887,16 @@ class MetaVLA(nn.Module):
                 logits = logits + bias[:, None, :]
         out = VLAOutput(logits=logits, kl=kl, x_T=x_T)
         if full_labels is not None:
-            target = full_labels[:, 1:]  # position t predicts token t + 1
-            labelled = target != IGNORE_INDEX  # (B, T' - 1)
             if logits is not None:
-                rows = logits[:, :-1][labelled]  # (N, V)
-            else:
-                rows = self.llm.lm_head(h[:, :-1][labelled])
+                metrics = imitation_metrics(logits, full_labels, self.action_tokenizer, self.config.plan_tokens)
+            else:  # the LM head at the labelled positions only
+                target = full_labels[:, 1:]  # position t predicts token t + 1
+                labelled = target != IGNORE_INDEX  # (B, T' - 1)
+                rows = self.llm.lm_head(h[:, :-1][labelled])  # (N, V)
                 if bias is not None:
                     rows = rows + bias[labelled.nonzero()[:, 0]]
-            out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = labelled_metrics(
-                rows, target, self.action_tokenizer, self.config.plan_tokens)
+                metrics = labelled_metrics(rows, target, self.action_tokenizer, self.config.plan_tokens)
+            out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = metrics
             out.loss = out.ce + (0.0 if out.plan_ce is None else out.plan_ce) + (0.0 if kl is None else kl)
         return out
 

@@ -316,7 +316,7 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
 
 
 def adamw(params: list, cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW at --lr (REFERENCE s.4; the VLA loop sets each step's lr, `lr_at`) in torch's fused kernel: the
+    """AdamW at --lr (REFERENCE s.4; each loop sets its step's lr, `lr_at`) in torch's fused kernel: the
     same update rule in one pass over all tensors, not a dozen small ops per tensor (equal up to float rounding;
     the tiny VLA step's optimiser took 7.0 ms, now 2.4 ms, 2 CPU threads)."""
     return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
@@ -334,6 +334,7 @@ def lr_at(cfg: TrainConfig, step: int, steps: int | None = None) -> float:
 
 
 def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> float:
+    """Every parameter group steps at `lr`; returns it (the VLA loop logs it)."""
     for group in optimizer.param_groups:
         group["lr"] = lr
     return lr
