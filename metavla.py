@@ -859,7 +859,7 @@ class MetaVLA(nn.Module):
 
         `mar_vector` (B, dm) overrides MAR's output (the hook): logits = W h + W_m m at every position.
         `all_logits=False` (training, with labels): the LM head runs only at the positions that predict a
-        label (13 of the tiny run's ~56) and `logits` is None; the loss and metrics are the same numbers.
+        label (13 of the tiny run's ~45) and `logits` is None; the loss and metrics are the same numbers.
         The LM head over every position and its backward were about a tenth of a tiny training step.
         """
         B, T = input_ids.shape

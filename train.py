@@ -278,13 +278,28 @@ def text_tokenizer(suites: dict, aux: dict) -> mv.SentencePieceTokenizer:
     instructions and on stage 1's questions about them (GROUND_PROMPT, below), which come out as whole-word pieces;
     other text still encodes, through byte fallback.
 
-    DESIGN.md has the tiny model read bytes. That makes a toy prompt about 90 tokens, against 25 here, and a
-    training step 2.4x dearer (MetaVLAConfig.tiny): in the same minutes a run sees 2.4x fewer samples."""
+    DESIGN.md has the tiny model read bytes. That makes a toy prompt about 90 tokens, against 11 here, and a
+    training step 2.4x dearer (MetaVLAConfig.tiny): in the same minutes a run sees 2.4x fewer samples.
+
+    The text is OpenVLA's prompt, word for word; only the pieces are ours. The words around the instruction are
+    the same in every prompt, so each template's two fixed parts are one piece each (`template_pieces`): the
+    prompt is [BOS, "In: What action should the robot take to", instruction words, "?\nOut:", " "], 11 pieces
+    for a typical toy instruction rather than 22, and the sequence 45 tokens rather than 56. The decoder's cost
+    is about proportional to it (a step is mostly matrix products over the tokens)."""
     instructions = {e.instruction.lower() for ds in [*suites.values(), *aux.values()] for e in ds.episodes}
-    prompts = [template.format(text) for text in sorted(instructions) for template in (mv.PROMPT, GROUND_PROMPT)]
+    templates = (mv.PROMPT, GROUND_PROMPT)
+    prompts = [template.format(text) for text in sorted(instructions) for template in templates]
     lines = [line for prompt in prompts for line in prompt.split("\n")]
     symbols = [kind_piece(k.name) for k in toy_world.KINDS] + [HERE_PIECE]  # each kind's name one piece (Plans)
+    symbols += list(dict.fromkeys(piece for template in templates for piece in template_pieces(template)))
     return mv.SentencePieceTokenizer(mv.train_sentencepiece(lines, TINY_TEXT_VOCAB, symbols))
+
+
+def template_pieces(template: str) -> tuple[str, str]:
+    """A prompt template's text before and after the instruction, as SentencePiece writes them as pieces
+    (spaces as U+2581, the dummy prefix in front): PROMPT -> ("\u2581In:\u2581What...\u2581to", "?\nOut:")."""
+    head, tail = template.split("{}")
+    return "\u2581" + head.strip().replace(" ", "\u2581"), tail
 
 
 def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer=None) -> mv.MetaVLA:

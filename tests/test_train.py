@@ -257,8 +257,11 @@ def test_the_tiny_run_reads_text_in_word_pieces(toy, tmp_path):
     assert model.config.tokenizer == "sentencepiece" and model.config.base_vocab == model.tokenizer.vocab_size + 256
     ids = mv.prompt_ids(model.tokenizer, "put the left bowl on the plate")
     pieces = [model.tokenizer.sp.id_to_piece(i) for i in ids[1:]]
-    assert pieces[9:15] == ["\u2581put", "\u2581the", "\u2581left", "\u2581bowl", "\u2581on", "\u2581the"]
-    assert len(ids) < 30 and model.tokenizer.decode(ids[1:-1]).endswith("put the left bowl on the plate?\nOut:")
+    # OpenVLA's template around the instruction: one piece before it, one after (train.template_pieces)
+    head = "\u2581In:\u2581What\u2581action\u2581should\u2581the\u2581robot\u2581take\u2581to"
+    words = ["\u2581put", "\u2581the", "\u2581left", "\u2581bowl", "\u2581on", "\u2581the", "\u2581plate"]
+    assert pieces == [head, *words, "?\nOut:", "\u2581"]
+    assert model.tokenizer.decode(ids[1:]) == "In: What action should the robot take to put the left bowl on the plate?\nOut: "
     assert train.main(["--resume", str(tmp_path), "--max-steps", "2"]) == 0
     again = mv.MetaVLA.from_pretrained(ckpt)
     assert again.tokenizer.model_proto == model.tokenizer.model_proto
