@@ -205,20 +205,21 @@ def preprocess_images(images, size: int, means: list, stds: list, *, train: bool
     arr = _uint8_images(images)
     if len(means) != len(stds) or not means:
         raise DataError(f"preprocess_images: {len(means)} means and {len(stds)} stds, expected one pair per tower")
-    x = torch.from_numpy(np.array(arr)).permute(0, 3, 1, 2).float() / 255  # (B, 3, H, W); a contiguous, writable copy
-    B, _, H, W = x.shape
-    if train or center_crop:
+    B, H, W, _ = arr.shape
+    if train or center_crop:  # cropped while still uint8: fewer pixels to convert
         ch, cw = round(H * math.sqrt(CROP_AREA)), round(W * math.sqrt(CROP_AREA))  # side * sqrt(0.9), square
         if train:  # random_resized_crop(scale=[0.9, 0.9], ratio=[1, 1]): only the position is random
             top = torch.randint(0, H - ch + 1, (B,), generator=generator).tolist()
             left = torch.randint(0, W - cw + 1, (B,), generator=generator).tolist()
+            arr = np.stack([arr[i, t:t + ch, c:c + cw] for i, (t, c) in enumerate(zip(top, left))])
         else:
-            top, left = [(H - ch) // 2] * B, [(W - cw) // 2] * B
-        x = torch.stack([x[i, :, t:t + ch, c:c + cw] for i, (t, c) in enumerate(zip(top, left))])
+            t, c = (H - ch) // 2, (W - cw) // 2
+            arr = arr[:, t:t + ch, c:c + cw]
+    x = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float() / 255  # (B, 3, h, w)
     # Departure: OpenVLA's TF pipeline crops with crop_and_resize (bilinear, fractional box) after its
     # resize; one integer crop + one bicubic resize here (the CONTRACT's pipeline), same area.
     if x.shape[-2:] != (size, size):
-        x = F.interpolate(x, size=(size, size), mode="bicubic", antialias=True, align_corners=False).clamp(0, 1)
+        x = F.interpolate(x.contiguous(), size=(size, size), mode="bicubic", antialias=True, align_corners=False).clamp(0, 1)
     if train:
         x = _colour_jitter(x, generator)
     towers = [(x - torch.tensor(m).view(1, 3, 1, 1)) / torch.tensor(s).view(1, 3, 1, 1) for m, s in zip(means, stds)]
