@@ -198,6 +198,28 @@ def _uint8_images(images) -> np.ndarray:  # -> (B, H, W, 3) uint8
     return arr
 
 
+_RESIZE_MATRICES: dict = {}  # (n_in, n_out) -> (n_out, n_in)
+
+
+def bicubic_resize(x: torch.Tensor, size: int) -> torch.Tensor:  # (B, C, h, w) -> (B, C, size, size)
+    """F.interpolate(x, (size, size), mode="bicubic", antialias=True), as two matrix products.
+
+    The resize is separable and linear: each output row is a fixed weighting of input rows, and the same for
+    columns. R (size, h) is that weighting, found once by resizing the identity; then y = R_h x R_w^T. It gives
+    interpolate's values to float rounding (test_data) at a fraction of its cost on small frames (a batch of 32
+    toy frames: about 0.3 ms rather than 2-3 ms, one thread), and the tiny run resizes every frame it reads."""
+    def matrix(n_in: int) -> torch.Tensor:
+        if (n_in, size) not in _RESIZE_MATRICES:
+            # n_in one-pixel-high images, each with one pixel lit, resized along their width (the same along the
+            # height, images (n_in, 1, n_in, 1), came out constant from interpolate in torch 2.14)
+            eye = torch.eye(n_in).view(n_in, 1, 1, n_in)
+            rows = F.interpolate(eye, size=(1, size), mode="bicubic", antialias=True, align_corners=False)
+            _RESIZE_MATRICES[n_in, size] = rows.view(n_in, size).T.contiguous()  # (size, n_in)
+        return _RESIZE_MATRICES[n_in, size]
+
+    return matrix(x.shape[-2]) @ x @ matrix(x.shape[-1]).T
+
+
 def preprocess_images(images, size: int, means: list, stds: list, *, train: bool = False, center_crop: bool = True,
                       generator: torch.Generator | None = None) -> torch.Tensor:  # -> (B, 3 * towers, S, S)
     """uint8 upright images -> pixel values: crop (random at training, centred at evaluation) of 0.9 area,
@@ -219,7 +241,7 @@ def preprocess_images(images, size: int, means: list, stds: list, *, train: bool
     # Departure: OpenVLA's TF pipeline crops with crop_and_resize (bilinear, fractional box) after its
     # resize; one integer crop + one bicubic resize here (the CONTRACT's pipeline), same area.
     if x.shape[-2:] != (size, size):
-        x = F.interpolate(x.contiguous(), size=(size, size), mode="bicubic", antialias=True, align_corners=False).clamp(0, 1)
+        x = bicubic_resize(x, size).clamp(0, 1)
     if train:
         x = _colour_jitter(x, generator)
     towers = [(x - torch.tensor(m).view(1, 3, 1, 1)) / torch.tensor(s).view(1, 3, 1, 1) for m, s in zip(means, stds)]

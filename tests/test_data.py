@@ -11,6 +11,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 import data
 import toy_world as tw
@@ -483,6 +484,15 @@ def test_image_pipeline():
         data.preprocess_images(grey.astype(np.float32), 32, means, stds)
     with pytest.raises(data.DataError, match="uint8"):
         data.preprocess_images(grey[..., 0], 32, means, stds)
+
+
+@pytest.mark.parametrize("shape, size", [((4, 3, 61, 61), 64), ((2, 3, 128, 128), 64), ((2, 3, 256, 256), 224),
+                                         ((2, 3, 50, 70), 32)])
+def test_bicubic_resize_matches_interpolate(shape, size):
+    """data.bicubic_resize (two matrix products) against F.interpolate: up and down, square or not."""
+    x = torch.rand(shape, generator=torch.Generator().manual_seed(0))
+    expected = F.interpolate(x, size=(size, size), mode="bicubic", antialias=True, align_corners=False)
+    torch.testing.assert_close(data.bicubic_resize(x, size), expected, atol=1e-6, rtol=0)
 
 
 # ----------------------------------------------------------------------------------------------------
