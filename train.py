@@ -164,20 +164,20 @@ def _add_flag(p, name, type_name, default):
         p.add_argument(flag, type=kind, default=None, help=f"(default {default})")
 
 
-# 3 specials + 256 bytes + 30 kind names and HERE_PIECE (section "Plans") + merges: every word of the toy
-# instructions is one piece, each kind's name too (501 suffice)
+# 3 specials + 256 bytes + 30 kind names and HERE_PIECE (section "Plans") + the prompt templates' fixed parts
+# (template_pieces) + merges: every word of the toy instructions is one piece, each kind's name too (431 suffice)
 TINY_TEXT_VOCAB = 512
 # The tiny run's tower is pre-trained (stage 0) and then frozen. No image augmentation: the frozen tower reports
 # absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
 # zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). The decoder names its plan
 # before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same. The lr cools down to 0
 # over the last quarter of each stage: OpenVLA keeps its lr constant, but the tiny run stops far from converged
-# (3500 x 32 samples: 1.18 passes over its 94,810 target frames), and the cooldown lowers the loss it stops at.
-# The step counts are the ten minutes' (README, "Ten minutes"): 1000 stage-0 steps place things within 1.17 px,
-# where 2000 at a constant lr left 1.62 px; 3500 VLA steps took 8 min 26 s in all on 2 cores (11 min 31 s an hour
-# later, the cores a third slower), 4000 took 10 min 38 s.
-# Probes (README): 95 and 110 of 200 episodes (seeds 7, 8, one thread); the run itself 94.
-TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3500, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
+# (3000 x 32 samples: 1.01 passes over its 94,810 target frames), and the cooldown lowers the loss it stops at.
+# The step counts are the ten minutes' (README, "Ten minutes"), with a margin for this dev machine's slow hours,
+# whose cores ran up to a third slower: 1000 stage-0 steps place things within 1.17 px, where 2000 at a constant
+# lr left 1.62 px; 3500 VLA steps took 9 min 19 s in all on 2 cores at a middling hour, 3000 took 7 min 15 s and
+# 7 min 34 s. The run: 106 of 200 episodes; probes (one thread, seeds 7, 8): 97 and 83, and 92 and 99 at 3500.
+TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
                      log_every=25, eval_trials=5, vision_steps=1000, freeze_vision=True, image_aug=False,
                      plan_tokens=5)
 
