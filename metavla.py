@@ -164,8 +164,9 @@ class MetaVLAConfig:
 
         Text: byte-level by default (no tokenizer file; the unit tests' models). `text_vocab` = the size of a
         small SentencePiece model instead (the tiny run's, trained on its instructions by `train.py`): a toy
-        prompt is about 25 pieces rather than 90 bytes, and a training step 2.4x cheaper (measured on the toy
-        suites, recipe sft, batch 32, frozen tower, 2 CPU cores: 85 ms against 208 ms). The 256 action ids
+        prompt is 11 pieces rather than about 90 bytes. At 25 pieces (before the template's fixed parts became
+        one piece each) a training step was already 2.4x cheaper (the toy suites, recipe sft, batch 32, frozen
+        tower, 2 CPU cores: 85 ms against 208 ms). The 256 action ids
         follow the text ids, as the byte tokenizer's do, so no text piece is overwritten; one more id pads.
         """
         # 64 px toy images in 16 px patches: 16 patches keep a training step near 0.2 s on one CPU core.
