@@ -207,7 +207,7 @@ def bicubic_resize(x: torch.Tensor, size: int) -> torch.Tensor:  # (B, C, h, w) 
     The resize is separable and linear: each output row is a fixed weighting of input rows, and the same for
     columns. R (size, h) is that weighting, found once by resizing the identity; then y = R_h x R_w^T. It gives
     interpolate's values to float rounding (test_data) at a fraction of its cost on small frames (a batch of 32
-    toy frames: about 0.3 ms rather than 2-3 ms, one thread), and the tiny run resizes every frame it reads."""
+    toy frames: 1.2 ms rather than 2.7-4 ms, one thread), and the tiny run resizes every frame it reads."""
     def matrix(n_in: int) -> torch.Tensor:
         if (n_in, size) not in _RESIZE_MATRICES:
             # n_in one-pixel-high images, each with one pixel lit, resized along their width (the same along the

@@ -284,8 +284,8 @@ def text_tokenizer(suites: dict, aux: dict) -> mv.SentencePieceTokenizer:
     The text is OpenVLA's prompt, word for word; only the pieces are ours. The words around the instruction are
     the same in every prompt, so each template's two fixed parts are one piece each (`template_pieces`): the
     prompt is [BOS, "In: What action should the robot take to", instruction words, "?\nOut:", " "], 11 pieces
-    for a typical toy instruction rather than 22, and the sequence 45 tokens rather than 56. The decoder's cost
-    is about proportional to it (a step is mostly matrix products over the tokens)."""
+    for a typical toy instruction rather than 22, and a batch's sequence 45 tokens rather than 56: a VLA step 11-15 %
+    cheaper (README, stop 18; the tower, the projector and the optimiser do not shrink)."""
     instructions = {e.instruction.lower() for ds in [*suites.values(), *aux.values()] for e in ds.episodes}
     templates = (mv.PROMPT, GROUND_PROMPT)
     prompts = [template.format(text) for text in sorted(instructions) for template in templates]
