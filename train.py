@@ -846,10 +846,11 @@ def closed_loop(ckpt: Path, suites: list, cfg: TrainConfig, device, out: Path) -
     # Toy environments are cheap: a suite's episodes all step together, one batched policy call per step (the
     # default of 10 suits LIBERO's simulators; measured here: toy_spatial + toy_long in 21 s against 36 s).
     batch = max(len(toy_world.SUITES[s]) for s in toy) * cfg.eval_trials
-    # On CPU, one worker process per thread the run had (at most one per suite), each at one thread: decoding a
-    # batch of 50 one token at a time is mostly per-op overhead, which a second thread does not share but a second
-    # process does (the tiny run's 200 episodes on 2 cores: 22 s against 31 s in one process; the same successes).
-    workers = 1 if torch.device(device).type != "cpu" else max(1, min(len(toy), torch.get_num_threads()))
+    # On CPU, one worker process per thread the run had (at most one per suite), each with its share of the cores
+    # (evaluate.py): decoding a batch of 50 one token at a time is mostly per-op overhead, which a second thread
+    # does not share but a second process does (the tiny run's 200 episodes on 2 cores: 22 s against 31 s in one
+    # process; the same successes).
+    workers = 1 if torch.device(device).type != "cpu" else min(len(toy), torch.get_num_threads())
     result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", ",".join(toy), "--trials", str(cfg.eval_trials),
                                 "--envs-per-worker", str(batch), "--workers", str(workers),
                                 "--results", str(out / "eval_results.jsonl"), "--device", str(device)])
