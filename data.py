@@ -29,8 +29,8 @@ H W image size, S model image size.
 from __future__ import annotations
 
 import argparse
+import io
 import json
-import math
 import os
 import re
 import sys
@@ -144,10 +144,47 @@ def dataset_statistics(datasets) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------------
-# 2. Image pipeline (REFERENCE s.3 resize and normalisation, s.4 augmentation and centre crop)
+# 2. Image pipeline: OpenVLA's, pixel for pixel, shared by training and evaluation
+#
+#   uint8 (B, H, W, 3) upright
+#     -> crop of 0.9 area (random at training, centred at evaluation), bilinear, back to H x W: TF's
+#        crop_and_resize with a fractional box (dlimp's random_resized_crop; openvla_utils.crop_and_resize)
+#     -> colour jitter (training only; dlimp's augment_image), then back to uint8 as TF converts
+#     -> resize to the tower's S x S if the frame is not that size: PIL bicubic on uint8, as
+#        PrismaticImageProcessor does ("resize-naive"; a no-op for the 224 px LIBERO frames)
+#     -> [0, 1], normalised once per tower
 
 CROP_AREA = 0.9  # random-resized-crop scale at training; the same area, centred, at evaluation
 BRIGHTNESS, CONTRAST, SATURATION, HUE = 0.2, (0.8, 1.2), (0.8, 1.2), 0.05  # OpenVLA's image_augment_kwargs
+LIBERO_IMAGE_SIZE = 224  # the towers' input; resize_image(img, (224, 224)) in run_libero_eval.py
+JPEG_QUALITY = 95  # tf.image.encode_jpeg's default, "as done in RLDS dataset builder" (libero_utils.resize_image)
+
+
+def rotate_180(img: np.ndarray) -> np.ndarray:  # (H, W, 3) -> (H, W, 3)
+    """robosuite renders upside down (OpenGL's bottom-left origin); get_libero_image: img[::-1, ::-1]."""
+    return np.ascontiguousarray(img[::-1, ::-1])
+
+
+def jpeg_lanczos_resize(img: np.ndarray, size: int, quality: int = JPEG_QUALITY) -> np.ndarray:  # -> (S, S, 3)
+    """OpenVLA's resize_image: a JPEG round trip (the RLDS training images were JPEG-encoded), then a
+    lanczos3 antialiased resize to the model's input size. Departure: PIL instead of TensorFlow (not a
+    dependency here). PIL's LANCZOS is the same 3-lobe filter with its support widened when downscaling
+    (TF's antialias=True), but the two are not bit-identical (their JPEG codecs and kernels differ)."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(img)).save(buf, format="JPEG", quality=quality)
+    out = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
+    if out.size != (size, size):
+        out = out.resize((size, size), Image.LANCZOS)
+    return np.asarray(out, dtype=np.uint8)
+
+
+def libero_frame(rendered: np.ndarray, size: int = LIBERO_IMAGE_SIZE) -> np.ndarray:  # (H, W, 3) -> (S, S, 3)
+    """A LIBERO camera frame as rendered (upside down) -> the image the policy sees: rotated, JPEG round trip,
+    Lanczos to `size` (get_libero_image, then resize_image). Evaluation and LiberoSuite both call this, so
+    a demo frame reaches the model exactly as a live one does."""
+    return jpeg_lanczos_resize(rotate_180(rendered), size)
 
 
 def _rgb_to_hsv(x: torch.Tensor) -> torch.Tensor:  # (B, 3, H, W) in [0, 1] -> (B, 3, H, W) h, s, v in [0, 1]
@@ -198,60 +235,91 @@ def _uint8_images(images) -> np.ndarray:  # -> (B, H, W, 3) uint8
     return arr
 
 
-_RESIZE_MATRICES: dict = {}  # (n_in, n_out) -> (n_out, n_in)
+def to_float(u8: torch.Tensor) -> torch.Tensor:
+    """tf.image.convert_image_dtype(uint8 -> float32): a cast times 1 / 255 (a product, not a quotient)."""
+    return u8.float() * (1.0 / 255)
 
 
-def bicubic_resize(x: torch.Tensor, size: int) -> torch.Tensor:  # (B, C, h, w) -> (B, C, size, size)
-    """F.interpolate(x, (size, size), mode="bicubic", antialias=True), as two matrix products.
+def to_uint8(x: torch.Tensor) -> torch.Tensor:
+    """tf.image.convert_image_dtype(float32 -> uint8, saturate=True): x * 255.5, clipped, truncated."""
+    return (x * 255.5).clamp(0, 255).to(torch.uint8)
 
-    The resize is separable and linear: each output row is a fixed weighting of input rows, and the same for
-    columns. R (size, h) is that weighting, found once by resizing the identity; then y = R_h x R_w^T. It gives
-    interpolate's values to float rounding (test_data) at a fraction of its cost on small frames (a batch of 32
-    toy frames: 1.2 ms rather than 2.7-4 ms, one thread), and the tiny run resizes every frame it reads."""
-    def matrix(n_in: int) -> torch.Tensor:
-        if (n_in, size) not in _RESIZE_MATRICES:
-            # n_in one-pixel-high images, each with one pixel lit, resized along their width (the same along the
-            # height, images (n_in, 1, n_in, 1), came out constant from interpolate in torch 2.14)
-            eye = torch.eye(n_in).view(n_in, 1, 1, n_in)
-            rows = F.interpolate(eye, size=(1, size), mode="bicubic", antialias=True, align_corners=False)
-            _RESIZE_MATRICES[n_in, size] = rows.view(n_in, size).T.contiguous()  # (size, n_in)
-        return _RESIZE_MATRICES[n_in, size]
 
-    return matrix(x.shape[-2]) @ x @ matrix(x.shape[-1]).T
+def crop_and_resize(x: torch.Tensor, boxes: torch.Tensor, out_hw: tuple) -> torch.Tensor:
+    """tf.image.crop_and_resize, bilinear (crop_and_resize_op.cc): x (B, C, H, W) float32, boxes (B, 4) as
+    fractions (y1, x1, y2, x2) -> (B, C, h, w). Output pixel i samples input coordinate
+    y1 (H - 1) + i (y2 - y1) (H - 1) / (h - 1), interpolated between its two neighbours in the same float32
+    order as TF's kernel. Indices are kept inside the image where TF would extrapolate (a box edge a
+    rounding error past 1); the boxes used here never reach it."""
+    B, C, H, W = x.shape
+    h, w = out_hw
+    y1, x1, y2, x2 = boxes.float().unbind(1)  # (B,) each
+
+    def samples(a, b, n_in, n_out):  # -> floor index, ceil index, lerp weight, each (B, n_out)
+        scale = (b - a) * (n_in - 1) / (n_out - 1)
+        at = a[:, None] * (n_in - 1) + torch.arange(n_out, dtype=torch.float32)[None] * scale[:, None]
+        lo = at.floor()
+        return lo.long().clamp(0, n_in - 1), at.ceil().long().clamp(0, n_in - 1), at - lo
+
+    top, bottom, y_lerp = samples(y1, y2, H, h)
+    left, right, x_lerp = samples(x1, x2, W, w)
+    img = x.permute(0, 2, 3, 1)  # (B, H, W, C)
+    b = torch.arange(B)[:, None, None]
+
+    def at(rows, cols):  # (B, h, w, C)
+        return img[b, rows[:, :, None], cols[:, None, :]]
+
+    xl, yl = x_lerp[:, None, :, None], y_lerp[:, :, None, None]
+    top_row = at(top, left) + (at(top, right) - at(top, left)) * xl
+    bottom_row = at(bottom, left) + (at(bottom, right) - at(bottom, left)) * xl
+    return (top_row + (bottom_row - top_row) * yl).permute(0, 3, 1, 2)
+
+
+def crop_boxes(n: int, train: bool, generator: torch.Generator | None = None) -> torch.Tensor:  # -> (n, 4)
+    """Boxes of CROP_AREA: side sqrt(0.9) of the frame in float32, as tf.sqrt computes it. At training dlimp's
+    random_resized_crop(scale=[0.9, 0.9], ratio=[1, 1]) draws the offset uniformly in [0, 1 - side); at
+    evaluation openvla_utils.crop_and_resize centres it at (1 - side) / 2."""
+    side = torch.tensor(np.sqrt(np.float32(CROP_AREA)))  # correctly rounded, as TF's; torch.sqrt is an ulp off
+    if train:
+        offset = torch.rand(n, 2, generator=generator) * (1 - side)  # (n, 2): top, left
+    else:
+        offset = ((1 - side) / 2).expand(n, 2)
+    return torch.cat([offset, offset + side], 1)
+
+
+def pil_resize(images: np.ndarray, size: int) -> np.ndarray:  # (B, H, W, 3) uint8 -> (B, S, S, 3) uint8
+    """PrismaticImageProcessor's resize: torchvision's resize of a PIL image, i.e. PIL's bicubic resize on
+    uint8 (two separable passes, rounded to uint8 after each), aspect ratio not kept ("resize-naive")."""
+    from PIL import Image
+
+    return np.stack([np.asarray(Image.fromarray(img).resize((size, size), Image.BICUBIC)) for img in images])
 
 
 def preprocess_images(images, size: int, means: list, stds: list, *, train: bool = False, center_crop: bool = True,
                       generator: torch.Generator | None = None) -> torch.Tensor:  # -> (B, 3 * towers, S, S)
-    """uint8 upright images -> pixel values: crop (random at training, centred at evaluation) of 0.9 area,
-    bicubic antialiased resize to `size`, colour jitter (training), normalised once per vision tower."""
+    """uint8 upright images -> pixel values, the pipeline drawn at the top of this section."""
     arr = _uint8_images(images)
     if len(means) != len(stds) or not means:
         raise DataError(f"preprocess_images: {len(means)} means and {len(stds)} stds, expected one pair per tower")
     B, H, W, _ = arr.shape
-    if train or center_crop:  # cropped while still uint8: fewer pixels to convert
-        ch, cw = round(H * math.sqrt(CROP_AREA)), round(W * math.sqrt(CROP_AREA))  # side * sqrt(0.9), square
-        if train:  # random_resized_crop(scale=[0.9, 0.9], ratio=[1, 1]): only the position is random
-            top = torch.randint(0, H - ch + 1, (B,), generator=generator).tolist()
-            left = torch.randint(0, W - cw + 1, (B,), generator=generator).tolist()
-            arr = np.stack([arr[i, t:t + ch, c:c + cw] for i, (t, c) in enumerate(zip(top, left))])
-        else:
-            t, c = (H - ch) // 2, (W - cw) // 2
-            arr = arr[:, t:t + ch, c:c + cw]
-    x = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float() / 255  # (B, 3, h, w)
-    # Departure: OpenVLA's TF pipeline crops with crop_and_resize (bilinear, fractional box) after its
-    # resize; one integer crop + one bicubic resize here (the CONTRACT's pipeline), same area.
-    if x.shape[-2:] != (size, size):
-        x = bicubic_resize(x, size).clamp(0, 1)
-    if train:
-        x = _colour_jitter(x, generator)
+    if train or center_crop:
+        x = to_float(torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2))  # (B, 3, H, W)
+        x = crop_and_resize(x, crop_boxes(B, train, generator), (H, W)).clamp(0, 1)
+        if train:
+            x = _colour_jitter(x, generator)
+        arr = to_uint8(x).permute(0, 2, 3, 1).numpy()  # OpenVLA hands the processor uint8 images
+    if (H, W) != (size, size):
+        arr = pil_resize(arr, size)
+    x = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float() / 255  # TVF.to_tensor
     towers = [(x - torch.tensor(m).view(1, 3, 1, 1)) / torch.tensor(s).view(1, 3, 1, 1) for m, s in zip(means, stds)]
-    return torch.cat(towers, 1)  # DINO's channels first (CONTRACT: means/stds in tower order)
+    return torch.cat(towers, 1)  # (B, 3 * towers, S, S), DINO's channels first
 
 
 # ----------------------------------------------------------------------------------------------------
 # 3. Writing LIBERO-layout HDF5; the toy demos
 
 IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
+TOY_ENV_NAME = "ToyEnv"  # env_args["env_name"] of make_toy_demos' files: frames the toy world rendered
 IMAGE_COMPRESSION = "lzf"  # fast both ways; one chunk per frame so a random read decodes one frame
 
 
@@ -327,7 +395,7 @@ def make_toy_demos(out_dir, n_per_task: int = TOY_DEMOS_PER_TASK, aux: bool = Tr
             bar.update()
         folder = Path(out_dir) / task.suite
         folder.mkdir(parents=True, exist_ok=True)
-        env_args = {"type": 1, "env_name": "ToyEnv", "problem_name": task.name, "bddl_file": task.bddl_file,
+        env_args = {"type": 1, "env_name": TOY_ENV_NAME, "problem_name": task.name, "bddl_file": task.bddl_file,
                     "env_kwargs": {"camera_heights": TOY_IMAGE_SIZE, "camera_widths": TOY_IMAGE_SIZE}}
         problem_info = {"problem_name": task.name, "domain_name": "toy_world", "language_instruction": task.language}
         write_libero_hdf5(folder / f"{task.name}_demo.hdf5", demos, problem_info, env_args,
@@ -450,9 +518,13 @@ def instruction_from_file_name(path) -> str:
 
 class LiberoSuite(EpisodeDataset):
     """A LIBERO suite: a directory of *_demo.hdf5 files (or one such file), official or no_noops layout.
-    Images are stored as rendered (upside down) and come back upright; actions in model convention."""
+    Images are stored as rendered (upside down) and come back as the policy sees them at evaluation: the
+    simulator's frames through `libero_frame` (rotated, JPEG round trip, Lanczos to `image_size`; None
+    keeps them at their stored size, rotated only), the toy world's rotated only, as its evaluation does.
+    Actions come back in model convention."""
 
-    def __init__(self, path, name: str | None = None, filter_noops: bool = False):
+    def __init__(self, path, name: str | None = None, filter_noops: bool = False,
+                 image_size: int | None = LIBERO_IMAGE_SIZE):
         path = Path(path)
         if path.is_dir():
             files = sorted(path.glob("*_demo.hdf5"))
@@ -464,17 +536,27 @@ class LiberoSuite(EpisodeDataset):
             raise DataError(f"{path}: no such file or directory (expected a LIBERO suite directory)")
         self.name = name or (path.name if path.is_dir() else Path(path).name.removesuffix("_demo.hdf5"))
         self.filter_noops = filter_noops
-        self.image_shape = None
+        self.stored_shape, self.toy = None, None  # (H, W, 3) of every demo's frames; the toy world's files?
         episodes, actions = [], []
         for file in files:
             self._read_file(str(file), episodes, actions)
         self._index(episodes, actions)
+        self.image_size = None if self.toy else image_size
+        self.image_shape = (image_size, image_size, 3) if self.image_size else self.stored_shape
 
     def _read_file(self, path: str, episodes: list, actions: list) -> None:
         f = _h5(path)
         if not isinstance(f.get("data"), h5py.Group):
             raise DataError(f"{path}: no group 'data' (expected LIBERO's data/demo_i layout)")
         attrs = f["data"].attrs
+        try:
+            toy = json.loads(attrs.get("env_args", "{}")).get("env_name") == TOY_ENV_NAME
+        except (ValueError, AttributeError):
+            raise DataError(f"{path}: data.attrs['env_args'] is not a JSON object") from None
+        if self.toy is not None and toy != self.toy:
+            raise DataError(f"{path}: toy-world and LIBERO demos in one suite (env_args env_name {TOY_ENV_NAME!r} "
+                            f"in some files only)")
+        self.toy = toy
         if "problem_info" in attrs:
             try:
                 instruction = json.loads(attrs["problem_info"])["language_instruction"]
@@ -500,10 +582,10 @@ class LiberoSuite(EpisodeDataset):
                 raise DataError(f"{path}: {a_key} has NaN or infinite values (first at step {t}), expected finite")
             if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3 or len(img) != len(a):
                 raise DataError(f"{path}: {i_key} is {img.dtype} {img.shape}, expected uint8 ({len(a)}, H, W, 3)")
-            if self.image_shape and img.shape[1:] != self.image_shape:
-                raise DataError(f"{path}: {i_key} frames are {img.shape[1:3]}, expected {self.image_shape[:2]} "
+            if self.stored_shape and img.shape[1:] != self.stored_shape:
+                raise DataError(f"{path}: {i_key} frames are {img.shape[1:3]}, expected {self.stored_shape[:2]} "
                                 f"like the suite's other demos")
-            self.image_shape = img.shape[1:]
+            self.stored_shape = img.shape[1:]
             keep = noop_keep_mask(a) if self.filter_noops else np.ones(len(a), dtype=bool)
             episodes.append(Episode(path, key, task, instruction, np.flatnonzero(keep)))
             actions.append(gripper_to_model(a[keep]))
@@ -520,7 +602,9 @@ class LiberoSuite(EpisodeDataset):
         key = f"data/{episode.key}/obs/agentview_rgb"
         try:  # one read per frame: h5py's fancy indexing costs more than a chunk's decompression
             ds = _h5_frames(episode.source, key)
-            return [ds[int(t)][::-1, ::-1] for t in frames]  # undo robosuite's upside-down render (REFERENCE s.5)
+            if self.image_size:  # a JPEG and a resize per read: about a millisecond, not worth a cache of frames
+                return [libero_frame(ds[int(t)], self.image_size) for t in frames]
+            return [ds[int(t)][::-1, ::-1] for t in frames]  # undo the upside-down render only
         except OSError as e:
             raise DataError(f"{episode.source}: reading {key} failed ({str(e).splitlines()[0]})") from None
 

@@ -6,8 +6,8 @@
 
 Read top to bottom:
   1. the protocol: OpenVLA's LIBERO evaluation as named constants, each with its source
-  2. the image and action pieces that sit between an environment and the model (rotation, JPEG round
-     trip + lanczos resize, gripper binarise + invert)
+  2. the action piece that sits between the model and an environment (gripper binarise + invert); the
+     image piece (rotation, JPEG round trip, Lanczos resize) is data.libero_frame, shared with training
   3. environments: making `import libero` safe to run unattended, and `TaskEnv`, the adapter that puts
      one task of either family (toy or LIBERO) behind the same reset/step API
   4. policies in LeRobot's contract (`reset()`, `select_action(batch) -> (B, 7)`): `VLAPolicy` around
@@ -66,7 +66,6 @@ LIBERO_ENV_SEED = 0  # get_libero_env: env.seed(0), "seed seems to affect object
 # Departure: OpenVLA also renders robot0_eye_in_hand and never reads it. Rendering agentview alone gives
 # bit-identical agentview pixels and physics (checked) at about half the cost per step (0.15 s vs 0.27 s).
 LIBERO_CAMERAS = ("agentview",)
-JPEG_QUALITY = 95  # resize_image: tf.image.encode_jpeg's default quality, "as done in RLDS dataset builder"
 DEFAULT_SEED = 7  # GenerateConfig.seed, set in random / numpy / torch (set_seed_everywhere)
 DEFAULT_TRIALS = 50  # GenerateConfig.num_trials_per_task; trial k starts from the suite's k-th initial state
 GRIPPER_DIM = 6  # last of the 7 action dims
@@ -87,28 +86,7 @@ def one_line(exc: BaseException) -> str:
 
 
 # ----------------------------------------------------------------------------------------------------
-# 2. Image and action pieces between an environment and the model
-
-
-def rotate_180(img: np.ndarray) -> np.ndarray:  # (H, W, 3) -> (H, W, 3)
-    """robosuite renders upside down (OpenGL's bottom-left origin); get_libero_image: img[::-1, ::-1]."""
-    return np.ascontiguousarray(img[::-1, ::-1])
-
-
-def jpeg_lanczos_resize(img: np.ndarray, size: int, quality: int = JPEG_QUALITY) -> np.ndarray:  # -> (S, S, 3)
-    """OpenVLA's resize_image: a JPEG round trip (the RLDS training images were JPEG-encoded), then a
-    lanczos3 antialiased resize to the model's input size. Departure: PIL instead of TensorFlow (not a
-    dependency here). PIL's LANCZOS is the same 3-lobe filter with its support widened when downscaling
-    (TF's antialias=True), but the two are not bit-identical (their JPEG codecs and kernels differ).
-    The 0.9-area centre crop comes later, inside the model's own pipeline (data.preprocess_images)."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(img)).save(buf, format="JPEG", quality=quality)
-    out = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
-    if out.size != (size, size):
-        out = out.resize((size, size), Image.LANCZOS)
-    return np.asarray(out, dtype=np.uint8)
+# 2. The action piece between the model and an environment
 
 
 def gripper_to_env(actions: np.ndarray) -> np.ndarray:  # (..., A) -> (..., A)
@@ -217,6 +195,38 @@ def episode_limit(suite: str, override: int | None) -> int:
     return data.max_steps(suite)
 
 
+class SceneDraws:
+    """Trial k's scene as OpenVLA's loop draws it, whichever worker or environment runs the trial.
+
+    LIBERO samples the fixtures' placement (cabinet, stove, rack: about 1 cm) from NumPy's global generator at
+    every reset, and set_init_state does not restore it. OpenVLA's run_libero_eval.py seeds one environment
+    per task once (get_libero_env: env.seed(0)) and runs trials 0..49 in order, so trial k sees the generator
+    after k resets. Here the generator's state after each reset is recorded per task, and trial k starts
+    from the state after k resets: free when a worker runs a task's trials in order, and a replay of the
+    missing resets (once per worker and task) when its share of the trials starts later.
+    """
+
+    def __init__(self):
+        self.after = {}  # (suite, task) -> [global generator state after 0, 1, 2, ... resets since env.seed(0)]
+
+    def reset(self, task_env: TaskEnv, trial: int):
+        states = self.after.get((task_env.suite, task_env.task_id))
+        if states is None:
+            task_env.env.seed(LIBERO_ENV_SEED)  # ControlEnv.seed: np.random.seed, the global generator
+            states = self.after[task_env.suite, task_env.task_id] = [np.random.get_state()]
+        while len(states) <= trial:  # the resets of the trials before this one, never run in this process
+            np.random.set_state(states[-1])
+            task_env.env.reset()
+            states.append(np.random.get_state())
+        np.random.set_state(states[trial])
+        task_env.env.reset()
+        if len(states) == trial + 1:
+            states.append(np.random.get_state())
+
+
+SCENE_DRAWS = SceneDraws()  # one per process: each worker keeps its own record
+
+
 class TaskEnv:
     """One task of one suite behind one API for both families (the env adapter of the rollout loop).
 
@@ -237,20 +247,27 @@ class TaskEnv:
                 self.env = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=LIBERO_RENDER_SIZE,
                                               camera_widths=LIBERO_RENDER_SIZE, camera_names=list(LIBERO_CAMERAS))
             self.wait_steps = NUM_STEPS_WAIT
-            self.jpeg_resize_to = image_size  # OpenVLA's resize_image, before the model's own pipeline
+            self.image_size = image_size  # OpenVLA's resize_image, before the model's own pipeline
+            self.scenes = SCENE_DRAWS
         else:
             self.env = bench.make_env(task_id)
             self.wait_steps = 0
-            self.jpeg_resize_to = None  # toy demos are stored raw (no JPEG); predict_action resizes
-        self.env.seed(LIBERO_ENV_SEED)  # toy world: seeds only reset()'s layout, which set_init_state replaces
+            self.image_size = None  # toy demos are stored as rendered (no JPEG); predict_action resizes
+            self.scenes = None  # the toy world draws nothing at reset that set_init_state does not replace
+            self.env.seed(LIBERO_ENV_SEED)
 
     def observe(self, raw: dict) -> dict:
-        frame = rotate_180(raw["agentview_image"])
-        image = frame if self.jpeg_resize_to is None else jpeg_lanczos_resize(frame, self.jpeg_resize_to)
+        import data
+
+        frame = data.rotate_180(raw["agentview_image"])
+        image = frame if self.image_size is None else data.libero_frame(raw["agentview_image"], self.image_size)
         return {"image": image, "frame": frame}
 
     def reset(self, trial: int) -> dict:
-        self.env.reset()
+        if self.scenes is not None:
+            self.scenes.reset(self, trial)
+        else:
+            self.env.reset()
         raw = self.env.set_init_state(self.init_states[trial])
         for _ in range(self.wait_steps):  # done is ignored while waiting, as upstream
             raw, _, _, _ = self.env.step(list(DUMMY_ACTION))

@@ -382,6 +382,50 @@ def openvla_key_table(config) -> list:
     return table + [(s, d and f"llm.{d}") for s, d in metavla.llama_key_table("language_model.")]
 
 
+# transformers' `LlamaConfig()` defaults (configuration_llama.py), which are Llama-2-7B's. transformers 4.40.1,
+# under which OpenVLA's converter wrote the released config.json files, leaves out every field equal to its
+# default: openvla-7b's text_config holds only model_type, pad_token_id, torch_dtype and vocab_size, and
+# OpenVLAConfig rebuilds the rest with `LlamaConfig(**text_config)`.
+LLAMA_CONFIG_DEFAULTS = {"hidden_size": 4096, "intermediate_size": 11008, "num_hidden_layers": 32,
+                         "num_attention_heads": 32, "rms_norm_eps": 1e-6, "rope_theta": 10000.0, "hidden_act": "silu"}
+# The heads of prismatic's Llama-2 backbones (prismatic/models/backbones/llm/llama2.py, vicuna.py: the
+# meta-llama / lmsys hub configs): the one size no tensor shape fixes. Keyed by config.json's llm_backbone_id.
+LLM_BACKBONE_HEADS = {"llama2-7b-pure": 32, "llama2-7b-chat": 32, "vicuna-v15-7b": 32,
+                      "llama2-13b-pure": 40, "llama2-13b-chat": 40, "vicuna-v15-13b": 40}
+LLM_PREFIX = "language_model.model."
+
+
+def openvla_text_config(cfg: dict, shapes: dict, where) -> dict:
+    """config.json's `text_config` with its absent fields filled, as transformers' LlamaConfig fields.
+
+    Sizes the weights fix (vocabulary, width, MLP width, depth) are read from the tensors when absent; a
+    present one must agree with them. The heads come from `llm_backbone_id`'s backbone where it names one
+    we know, else from LlamaConfig's default (32) as OpenVLAConfig would; the norm eps and RoPE base from
+    LlamaConfig's defaults. A wrong head count then fails in the key table, naming the k_proj key.
+    """
+    text = dict(cfg["text_config"])
+    for key in (f"{LLM_PREFIX}embed_tokens.weight", f"{LLM_PREFIX}layers.0.mlp.gate_proj.weight"):
+        if key not in shapes:
+            raise CheckpointError(f"{where.parent}: missing key '{key}'")
+    layers = {int(m.group(1)) for k in shapes if (m := re.match(re.escape(LLM_PREFIX) + r"layers\.(\d+)\.", k))}
+    vocab, width = shapes[f"{LLM_PREFIX}embed_tokens.weight"]
+    measured = {"vocab_size": (vocab, "embed_tokens.weight rows"), "hidden_size": (width, "embed_tokens.weight width"),
+                "intermediate_size": (shapes[f"{LLM_PREFIX}layers.0.mlp.gate_proj.weight"][0], "gate_proj.weight rows"),
+                "num_hidden_layers": (max(layers) + 1, "layers in the weights")}
+    for field_name, (value, what) in measured.items():
+        if field_name in text and text[field_name] != value:
+            raise CheckpointError(f"{where}: text_config '{field_name}' is {text[field_name]}, but the weights have "
+                                  f"{value} ({what})")
+        text[field_name] = value
+    heads = LLM_BACKBONE_HEADS.get(cfg.get("llm_backbone_id"))
+    if heads is not None and text.get("num_attention_heads", heads) != heads:
+        raise CheckpointError(f"{where}: text_config 'num_attention_heads' is {text['num_attention_heads']}, but "
+                              f"llm_backbone_id {cfg['llm_backbone_id']!r} has {heads}")
+    if heads is not None:
+        text.setdefault("num_attention_heads", heads)
+    return {**LLAMA_CONFIG_DEFAULTS, **text}
+
+
 def load_openvla(path: Path, cfg: dict, dtype, device, overrides):
     """Build MetaVLA from an OpenVLA HF checkpoint directory (config.json, shards, tokenizer.model, ...)."""
     import metavla
@@ -402,19 +446,22 @@ def load_openvla(path: Path, cfg: dict, dtype, device, overrides):
         p = read_json(pre)
         norms = p.get("tvf_normalize_params") or [{"mean": m, "std": s} for m, s in zip(p["means"], p["stds"])]
         towers = tuple(replace(t, mean=tuple(n["mean"]), std=tuple(n["std"])) for t, n in zip(towers, norms))
-    text = dict(cfg["text_config"])
-    embed = shapes.get("language_model.model.embed_tokens.weight")
-    if embed is None:
-        raise CheckpointError(f"{path}: missing key 'language_model.model.embed_tokens.weight'")
-    text["vocab_size"] = embed[0]  # the padded vocabulary (32064) is what the weights have
-    text.setdefault("hidden_size", embed[1])
-    llm = metavla.llama_config_from_hf(text, where)
+    text = openvla_text_config(cfg, shapes, where)
+    try:
+        llm = metavla.llama_config_from_hf(text, where)
+    except CheckpointError:
+        raise
+    except ValueError as e:  # LlamaConfig's own checks, e.g. a head count that does not divide the width
+        raise CheckpointError(f"{where}: text_config: {e}") from None
     pad = cfg.get("pad_token_id", text.get("pad_token_id", 32000))
     config = metavla.MetaVLAConfig(
         towers=towers, llm=llm, tokenizer="sentencepiece",
         base_vocab=pad,  # OpenVLA's ActionTokenizer uses tokenizer.vocab_size = 32000, where <PAD> was appended
         bos_id=text.get("bos_token_id", 1), eos_id=text.get("eos_token_id", 2), pad_id=pad,
-        n_bins=cfg.get("n_action_bins", 256), center_crop=True)  # run_libero_eval.py: center_crop=True
+        n_bins=cfg.get("n_action_bins", 256),
+        # The LIBERO fine-tunes were trained with random crops, and run_libero_eval.py acts with center_crop=True;
+        # the base model was not, and its own predict_action crops nothing. A fine-tune ships its statistics.
+        center_crop=(path / "dataset_statistics.json").exists())
     config = replace(config, **overrides)
     tokenizer = metavla.SentencePieceTokenizer(path / "tokenizer.model") if (path / "tokenizer.model").exists() else None
     if tokenizer is None:

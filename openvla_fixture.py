@@ -267,24 +267,33 @@ class FusedGeluMLPProjector(nn.Module):
         return self.fc3(F.gelu(self.fc2(F.gelu(self.fc1(x)))))  # exact (erf) GELU, nn.GELU() default
 
 
+# transformers 4.40.1 (the converter's) writes only the text_config fields that differ from LlamaConfig()'s
+# defaults; openvla-7b's config.json keeps exactly these four.
+OPENVLA_TEXT_CONFIG = {"model_type": "llama", "pad_token_id": PAD_TOKEN_ID, "torch_dtype": "bfloat16",
+                       "vocab_size": LLM_VOCAB}
+
+
 def text_config_dict(*, hidden: int, layers: int, heads: int, kv_heads: int, intermediate: int,
                      full: bool = False) -> dict:
-    """`text_config` as openvla-7b's config.json stores it.
-
-    transformers 4.40 writes only the fields that differ from `LlamaConfig()` defaults; openvla-7b's is
-    {"model_type": "llama", "pad_token_id": 32000, "torch_dtype": "bfloat16", "vocab_size": 32064}, all
-    else default (hidden 4096, 32 layers, 32 heads, MLP 11008, rms_norm_eps 1e-6, rope_theta 10000,
-    max_position_embeddings 2048). Ours adds the size fields that differ; rms_norm_eps, rope_theta,
-    max_position_embeddings, hidden_act, bos/eos ids stay implicit, so a loader must apply LlamaConfig's
-    defaults exactly as OpenVLA does. `full=True` writes them out too.
+    """`text_config` as openvla-7b's config.json stores it: the four fields of OPENVLA_TEXT_CONFIG, every
+    size left to LlamaConfig's defaults (hidden 4096, 32 layers, 32 heads, MLP 11008, rms_norm_eps 1e-6,
+    rope_theta 10000). A small checkpoint written this way keeps the defaults that no tensor shape shows
+    (32 heads, kv heads = heads); a loader reads the rest from the weights. `full=True` writes every field
+    out instead (a config written by a later transformers), which also allows grouped-query attention.
     """
-    d = {"model_type": "llama", "pad_token_id": PAD_TOKEN_ID, "torch_dtype": "bfloat16", "vocab_size": LLM_VOCAB,
-         "hidden_size": hidden, "intermediate_size": intermediate, "num_hidden_layers": layers,
-         "num_attention_heads": heads, "num_key_value_heads": kv_heads}
-    if full:
-        d.update(rms_norm_eps=1e-6, rope_theta=10000.0, max_position_embeddings=2048, hidden_act="silu",
-                 bos_token_id=1, eos_token_id=2, tie_word_embeddings=False, attention_bias=False)
-    return d
+    if not full:
+        if (heads, kv_heads) != (32, 32):
+            raise ValueError(f"a minimal text_config implies LlamaConfig's 32 heads (kv heads = heads), got {heads} / {kv_heads}")
+        return dict(OPENVLA_TEXT_CONFIG)
+    return {**OPENVLA_TEXT_CONFIG, "hidden_size": hidden, "intermediate_size": intermediate, "num_hidden_layers": layers,
+            "num_attention_heads": heads, "num_key_value_heads": kv_heads, "rms_norm_eps": 1e-6, "rope_theta": 10000.0,
+            "max_position_embeddings": 2048, "hidden_act": "silu", "bos_token_id": 1, "eos_token_id": 2,
+            "tie_word_embeddings": False, "attention_bias": False}
+
+
+def llama_sizes(text_config: dict, hidden: int, layers: int, intermediate: int) -> dict:
+    """The transformers LlamaConfig a checkpoint's Llama was built with: its text_config plus the sizes."""
+    return {"hidden_size": hidden, "num_hidden_layers": layers, "intermediate_size": intermediate, **text_config}
 
 
 def _randomize_(named_params, gen: torch.Generator) -> None:
@@ -372,7 +381,7 @@ def _write_json(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
-def openvla_config(*, image_size: int, text_config: dict, norm_stats: dict) -> dict:
+def openvla_config(*, image_size: int, text_config: dict, norm_stats: dict, llm_backbone_id: str) -> dict:
     """config.json of openvla-7b (OpenVLAConfig serialised by transformers 4.40.1), small text_config."""
     return {
         "arch_specifier": "no-align+fused-gelu-mlp",
@@ -382,7 +391,7 @@ def openvla_config(*, image_size: int, text_config: dict, norm_stats: dict) -> d
         "hf_llm_id": "meta-llama/Llama-2-7b-hf",
         "image_resize_strategy": "resize-naive",
         "image_sizes": [image_size, image_size],
-        "llm_backbone_id": "llama2-7b-pure",
+        "llm_backbone_id": llm_backbone_id,
         "llm_max_length": 2048,
         "model_type": "openvla",
         "n_action_bins": N_ACTION_BINS,
@@ -449,10 +458,10 @@ def tokenizer_files() -> dict:
 def make_openvla_checkpoint(out_dir, *, seed: int = 0, image_size: int = 56,
                             dino_width: int = 64, dino_depth: int = 4,
                             siglip_width: int = 96, siglip_depth: int = 5,
-                            llm_hidden: int = 64, llm_layers: int = 2, llm_heads: int = 4, llm_kv_heads: int = 2,
+                            llm_hidden: int = 128, llm_layers: int = 2, llm_heads: int = 32, llm_kv_heads: int = 32,
                             llm_intermediate: int = 172, max_shard_bytes: int = 4_000_000,
                             finetuned: bool = True, action_head_damping: float = 0.1,
-                            full_text_config: bool = False) -> dict:
+                            full_text_config: bool = False, llm_backbone_id: str = "llama2-7b-pure") -> dict:
     """Write a small checkpoint directory in the exact openvla/openvla-7b layout; return a summary.
 
     image_size 56 -> (56 / 14)^2 = 16 patches per tower (openvla-7b: 224 -> 256). The towers have
@@ -474,7 +483,7 @@ def make_openvla_checkpoint(out_dir, *, seed: int = 0, image_size: int = 56,
     projector = FusedGeluMLPProjector(dino_width + siglip_width, llm_hidden)
     text_config = text_config_dict(hidden=llm_hidden, layers=llm_layers, heads=llm_heads, kv_heads=llm_kv_heads,
                                    intermediate=llm_intermediate, full=full_text_config)
-    llm = LlamaForCausalLM(LlamaConfig(**text_config))
+    llm = LlamaForCausalLM(LlamaConfig(**llama_sizes(text_config, llm_hidden, llm_layers, llm_intermediate)))
     for module in (dino, siglip, projector, llm):
         _randomize_(module.named_parameters(), gen)
     with torch.no_grad():  # favour the action ids: greedy decoding then lands on them
@@ -495,7 +504,7 @@ def make_openvla_checkpoint(out_dir, *, seed: int = 0, image_size: int = 56,
 
     norm_stats = dict(PRETRAINING_NORM_STATS)
     _write_json(out_dir / "config.json", openvla_config(image_size=image_size, text_config=text_config,
-                                                        norm_stats=norm_stats))
+                                                        norm_stats=norm_stats, llm_backbone_id=llm_backbone_id))
     if finetuned:  # finetune.py save_dataset_statistics(): the fine-tuned dataset's statistics only
         _write_json(out_dir / "dataset_statistics.json", FINETUNE_NORM_STATS)
     _write_json(out_dir / "preprocessor_config.json", preprocessor_config(image_size))
@@ -521,7 +530,7 @@ def make_openvla_checkpoint(out_dir, *, seed: int = 0, image_size: int = 56,
         "dino": {"width": dino_width, "depth": dino_depth, "heads": VIT_HEADS, "feature_block": dino_depth - 2},
         "siglip": {"width": siglip_width, "depth": siglip_depth, "heads": VIT_HEADS, "feature_block": siglip_depth - 2,
                    "mlp_hidden": siglip.blocks[0].mlp.fc1.out_features},
-        "llm": text_config,
+        "llm": llama_sizes(text_config, llm_hidden, llm_layers, llm_intermediate),
         "unnorm_keys": sorted(norm_stats) + ([FINETUNE_KEY] if finetuned else []),
         "sentencepiece": {"pieces": sp.get_piece_size(), "lone_space_id": lone_space,
                           "bos": sp.bos_id(), "eos": sp.eos_id(), "unk": sp.unk_id()},
@@ -658,8 +667,13 @@ def load_reference(ckpt_dir) -> ReferenceOpenVLA:
     proj = groups["projector."]
     projector = FusedGeluMLPProjector(proj["fc1.weight"].shape[1], proj["fc3.weight"].shape[0])
     projector.load_state_dict(proj, strict=True)
-    # OpenVLAConfig: text_config = CONFIG_MAPPING["llama"](**text_config): LlamaConfig defaults fill the rest
-    llm = LlamaForCausalLM(LlamaConfig(**config["text_config"], attn_implementation="eager"))
+    # OpenVLAConfig: text_config = CONFIG_MAPPING["llama"](**text_config): LlamaConfig defaults fill the rest.
+    # A small checkpoint's sizes are not the defaults: they come from its tensors, the heads stay LlamaConfig's.
+    lm = groups["language_model."]
+    n_layers = 1 + max(int(k.split(".")[2]) for k in lm if k.startswith("model.layers."))
+    sizes = llama_sizes(config["text_config"], lm["model.embed_tokens.weight"].shape[1], n_layers,
+                        lm["model.layers.0.mlp.gate_proj.weight"].shape[0])
+    llm = LlamaForCausalLM(LlamaConfig(**sizes, attn_implementation="eager"))
     llm.load_state_dict(groups["language_model."], strict=True)
     return ReferenceOpenVLA(dino, siglip, projector, llm).float().eval()
 
@@ -715,24 +729,67 @@ def reference_prompt_ids(ckpt_dir, instruction: str) -> list[int]:
     return ids if ids[-1] == lone_space else ids + [lone_space]
 
 
-def reference_pixel_values(ckpt_dir, images) -> torch.Tensor:
-    """PrismaticImageProcessor, resize-naive: resize to S x S (bicubic, antialias), [0, 1], then normalise
-    per tower with `tvf_normalize_params` (what the HF processor applies), DINO's 3 channels first.
+def tf_crop_and_resize(image: np.ndarray, box, out_hw) -> np.ndarray:
+    """tf.image.crop_and_resize's bilinear CPU kernel (crop_and_resize_op.cc), one image (H, W, C) float32 and
+    one box (y1, x1, y2, x2), transcribed loop for loop in float32."""
+    f32 = np.float32
+    H, W, _ = image.shape
+    h, w = out_hw
+    y1, x1, y2, x2 = (f32(v) for v in box)
+    height_scale = (y2 - y1) * f32(H - 1) / f32(h - 1)
+    width_scale = (x2 - x1) * f32(W - 1) / f32(w - 1)
+    out = np.zeros((h, w, image.shape[2]), f32)
+    for y in range(h):
+        in_y = y1 * f32(H - 1) + f32(y) * height_scale
+        top, bottom = int(np.floor(in_y)), int(np.ceil(in_y))
+        y_lerp = f32(in_y - f32(top))
+        for x in range(w):
+            in_x = x1 * f32(W - 1) + f32(x) * width_scale
+            left, right = int(np.floor(in_x)), int(np.ceil(in_x))
+            x_lerp = f32(in_x - f32(left))
+            top_v = image[top, left] + (image[top, right] - image[top, left]) * x_lerp
+            bottom_v = image[bottom, left] + (image[bottom, right] - image[bottom, left]) * x_lerp
+            out[y, x] = top_v + (bottom_v - top_v) * y_lerp
+    return out
 
-    images: uint8 (B, H, W, 3) or (H, W, 3). The HF processor resizes with PIL on uint8; this resizes in
-    float with torch, so only uniform-colour images (which every resize keeps exact) compare bit-for-bit.
-    """
+
+def openvla_center_crop(img: np.ndarray) -> np.ndarray:
+    """get_vla_action(center_crop=True) in NumPy: convert_image_dtype to float32, the centred box of 0.9 area
+    (openvla_utils.crop_and_resize, its float32 arithmetic), crop_and_resize back to the frame's size, clip,
+    convert_image_dtype back to uint8 with saturate=True (x * 255.5, clipped, truncated)."""
+    x = img.astype(np.float32) * np.float32(1 / 255)
+    side = np.sqrt(np.float32(0.9))
+    offset = (np.float32(1) - side) / np.float32(2)
+    crop = tf_crop_and_resize(x, (offset, offset, offset + side, offset + side), img.shape[:2])
+    return np.clip(np.clip(crop, 0, 1) * np.float32(255.5), 0, 255).astype(np.uint8)
+
+
+def prismatic_processor(images: np.ndarray, size: int, means, stds) -> torch.Tensor:  # -> (B, 3 * towers, S, S)
+    """PrismaticImageProcessor ("resize-naive"): per tower TVF.resize of the PIL image to (size, size), bicubic,
+    then TVF.to_tensor and TVF.normalize; the towers' channels concatenated, DINO's first."""
+    import torchvision.transforms.functional as TVF
+    from PIL import Image
+
+    out = []
+    for img in images:
+        pil = Image.fromarray(img)
+        towers = [TVF.normalize(TVF.to_tensor(TVF.resize(pil, [size, size], interpolation=TVF.InterpolationMode.BICUBIC,
+                                                         antialias=True)), m, sd) for m, sd in zip(means, stds)]
+        out.append(torch.cat(towers, 0))
+    return torch.stack(out)
+
+
+def reference_pixel_values(ckpt_dir, images, center_crop: bool) -> torch.Tensor:
+    """OpenVLA's pixels for uint8 upright images (B, H, W, 3) or (H, W, 3): get_vla_action's centre crop when
+    asked (the LIBERO fine-tunes), then PrismaticImageProcessor with the checkpoint's `tvf_normalize_params`."""
     pre = json.loads((Path(ckpt_dir) / "preprocessor_config.json").read_text())
-    x = torch.as_tensor(np.asarray(images))
-    x = x[None] if x.ndim == 3 else x
-    x = x.permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
-    outs = []
-    for (_, h, w), norm in zip(pre["input_sizes"], pre["tvf_normalize_params"]):
-        y = F.interpolate(x, size=(h, w), mode="bicubic", antialias=True, align_corners=False)
-        mean = torch.tensor(norm["mean"]).view(1, 3, 1, 1)
-        std = torch.tensor(norm["std"]).view(1, 3, 1, 1)
-        outs.append((y - mean) / std)
-    return torch.cat(outs, dim=1)  # (B, 6, S, S)
+    images = np.asarray(images)
+    images = images[None] if images.ndim == 3 else images
+    if center_crop:
+        images = np.stack([openvla_center_crop(img) for img in images])
+    size = pre["input_sizes"][0][1]
+    norms = pre["tvf_normalize_params"]
+    return prismatic_processor(images, size, [n["mean"] for n in norms], [n["std"] for n in norms])
 
 
 def reference_unnormalize(token_ids, action_stats: dict, vocab_size: int = BASE_VOCAB,

@@ -4,17 +4,16 @@ normalisation by hand, the image pipeline, the banks (split, refresh, ranks, res
 CPU only, no download; the whole file runs in well under a minute."""
 import json
 import math
-import time
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 import data
 import toy_world as tw
+from openvla_fixture import openvla_center_crop, prismatic_processor, tf_crop_and_resize
 
 ALL_TOY = data.TOY_SUITES + (tw.TOY_AUX,)
 
@@ -69,26 +68,19 @@ def test_fast_path_agrees_with_the_env():
         np.testing.assert_array_equal(world.get_state(), env.get_sim_state())
 
 
-def test_render_speed_at_least_1000_steps_per_second():
-    """Full env.step (world + render + eye-in-hand + obs dict) on one core. The frames are real renders:
-    each checked one equals a fresh render of the state it shows, and the moving gripper changes them."""
+def test_rendered_steps_show_the_state():
+    """Full env.step (world + render + eye-in-hand + obs dict): each checked frame equals a fresh render of
+    the state it shows, and the moving gripper changes them. (Its speed is bench.py's toy_world figure.)"""
     bench = data.toy_benchmark("toy_long")
     env = bench.make_env(0)
     actions = np.random.default_rng(0).uniform(-1, 1, (400, 7))
     actions[:, 6] = np.where(np.arange(400) % 20 < 10, -1.0, 1.0)  # open and close now and then
-    best = math.inf
-    for _ in range(3):  # best of three: the cores are shared
-        env.set_init_state(bench.get_task_init_states(0)[0])
-        frames, states = [], []
-        start = time.perf_counter()
-        for a in actions:
-            obs, *_ = env.step(a)
-            frames.append(obs["agentview_image"])
-            states.append(env.get_sim_state())
-        best = min(best, time.perf_counter() - start)
-    rate = len(actions) / best
-    print(f"toy world: {rate:.0f} rendered steps/s on one core")
-    assert rate >= 1000
+    env.set_init_state(bench.get_task_init_states(0)[0])
+    frames, states = [], []
+    for a in actions:
+        obs, *_ = env.step(a)
+        frames.append(obs["agentview_image"])
+        states.append(env.get_sim_state())
     world, renderer = tw.ToyWorld(bench.get_task(0)), tw.Renderer("front", data.TOY_IMAGE_SIZE)
     for t in range(0, len(frames), 25):
         world.set_state(states[t])
@@ -364,7 +356,7 @@ def test_libero_layouts_round_trip_and_laziness(tmp_path):
     expected_grip = [1.0, 0.0, 0.5, 1.0]  # 1 - clip(g, 0, 1)
     for folder, text, n in ((official, "pick up the black bowl and place it on the plate", 7),
                             (regenerated, "put both the alphabet soup and the tomato sauce in the basket", 4)):
-        suite = data.LiberoSuite(folder)
+        suite = data.LiberoSuite(folder, image_size=None)  # frames as stored, rotated only
         assert len(suite) == n and suite.name == folder.name
         images, texts, actions, _ = suite.load(range(4))
         assert texts == [text] * 4
@@ -373,7 +365,7 @@ def test_libero_layouts_round_trip_and_laziness(tmp_path):
         assert np.all(images[:, -1, -1] == 255) and images.shape == (4, 8, 6, 3)  # marker now bottom-right
         np.testing.assert_array_equal(images[:, 0, 0, 0], 10 * np.arange(4))
     # Lazy: the images are read when asked for, not when the suite opens
-    suite = data.LiberoSuite(regenerated)
+    suite = data.LiberoSuite(regenerated, image_size=None)
     data.close_files()
     with h5py.File(regenerated / name, "r+") as f:
         f["data/demo_0/obs/agentview_rgb"][2] = 77
@@ -399,7 +391,7 @@ def test_noop_filter_against_a_hand_made_sequence(tmp_path):
     folder = tmp_path / "suite"
     folder.mkdir()
     data.write_libero_hdf5(folder / "a_demo.hdf5", [_demo(actions)], {"language_instruction": "a"})
-    suite = data.LiberoSuite(folder, filter_noops=True)
+    suite = data.LiberoSuite(folder, filter_noops=True, image_size=None)
     images, _, acts, _ = suite.load(range(len(suite)))
     np.testing.assert_array_equal(images[:, 0, 0, 0] // 10, np.flatnonzero(keep))  # the right frames survive
     assert suite.statistics()["num_transitions"] == 4 and len(data.LiberoSuite(folder)) == 8
@@ -456,43 +448,109 @@ def test_statistics_and_normalisation_by_hand():
     assert data.gripper_to_model(np.array([[0.0] * 6 + [-1.0], [0.0] * 6 + [1.0]]))[:, 6].tolist() == [1.0, 0.0]
 
 
-def test_image_pipeline():
-    img = np.zeros((64, 64, 3), np.uint8)
-    img[:] = (0, 0, 255)
-    img[0, :] = img[-1, :] = img[:, 0] = img[:, -1] = (255, 0, 0)  # a red 1-px frame
+def sample_images(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """Non-uniform images: uniform noise, and a toy-world scene resized to (h, w) with PIL (edges and flat areas)."""
+    from PIL import Image
+
+    noise = np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    bench = data.toy_benchmark("toy_spatial")
+    scene = bench.make_env(0).set_init_state(bench.get_task_init_states(0)[0])["agentview_image"][::-1, ::-1]
+    scene = np.asarray(Image.fromarray(np.ascontiguousarray(scene)).resize((w, h), Image.BICUBIC))
+    return np.stack([noise, scene])
+
+
+DINO_SIGLIP_MEANS = [(0.484375, 0.455078125, 0.40625), (0.5, 0.5, 0.5)]  # openvla-7b's bf16-rounded values
+DINO_SIGLIP_STDS = [(0.228515625, 0.2236328125, 0.224609375), (0.5, 0.5, 0.5)]
+
+
+@pytest.mark.parametrize("h, w, size", [(256, 256, 224), (40, 52, 56), (64, 64, 64)])
+def test_pixels_equal_the_prismatic_processor(h, w, size):
+    """Without the centre crop (the base openvla-7b) the model's pixels are the HF processor's, on any size."""
+    images = sample_images(h, w)
+    ours = data.preprocess_images(images, size, DINO_SIGLIP_MEANS, DINO_SIGLIP_STDS, center_crop=False)
+    torch.testing.assert_close(ours, prismatic_processor(images, size, DINO_SIGLIP_MEANS, DINO_SIGLIP_STDS),
+                               atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("h, w", [(224, 224), (64, 64), (41, 37)])
+def test_crop_and_resize_equals_tf_kernel(h, w):
+    """Float values against the float32 transcription of TF's kernel, for the centred and for random boxes."""
+    images = sample_images(h, w, seed=1)
+    x = data.to_float(torch.from_numpy(images).permute(0, 3, 1, 2))
+    boxes = torch.cat([data.crop_boxes(1, train=False), data.crop_boxes(1, train=True, generator=torch.Generator().manual_seed(2))])
+    ours = data.crop_and_resize(x, boxes, (h, w)).permute(0, 2, 3, 1).numpy()  # (2, h, w, 3)
+    for i in range(2):
+        expected = tf_crop_and_resize(images[i].astype(np.float32) * np.float32(1 / 255), boxes[i].numpy(), (h, w))
+        np.testing.assert_allclose(ours[i], expected, atol=2e-7, rtol=0)
+
+
+@pytest.mark.parametrize("h, w, size", [(224, 224, 224), (256, 256, 224), (64, 64, 64)])
+def test_centre_crop_equals_openvla(h, w, size):
+    """With the centre crop (the LIBERO fine-tunes): OpenVLA's crop to uint8 in get_vla_action, then the processor."""
+    images = sample_images(h, w, seed=3)
+    cropped = np.stack([openvla_center_crop(img) for img in images])
+    ours = data.preprocess_images(images, size, DINO_SIGLIP_MEANS, DINO_SIGLIP_STDS, center_crop=True)
+    expected = prismatic_processor(cropped, size, DINO_SIGLIP_MEANS, DINO_SIGLIP_STDS)
+    # The same uint8 pixels, save where float32 rounding in another order puts x * 255.5 across an integer.
+    levels = (ours[:, :3] - expected[:, :3]) * torch.tensor(DINO_SIGLIP_STDS[0]).view(1, 3, 1, 1) * 255
+    assert levels.abs().max() <= 1 + 1e-3 and (levels.abs() > 0.5).float().mean() < 1e-3
+    assert not torch.allclose(ours, prismatic_processor(images, size, DINO_SIGLIP_MEANS, DINO_SIGLIP_STDS))
+
+
+def test_crop_boxes():
+    side = np.sqrt(np.float32(0.9))  # sqrt(0.9) of the side: 0.9 of the area
+    centre = data.crop_boxes(3, train=False)
+    np.testing.assert_array_equal(centre.numpy(), np.tile([(1 - side) / 2] * 2 + [(1 - side) / 2 + side] * 2, (3, 1)))
+    boxes = data.crop_boxes(1000, train=True, generator=torch.Generator().manual_seed(0))
+    np.testing.assert_allclose((boxes[:, 2:] - boxes[:, :2]).numpy(), side, atol=1e-6)  # always 0.9 of the area
+    assert boxes[:, :2].min() >= 0 and boxes[:, 2:].max() <= 1 and boxes[:, :2].max() > 0.9 * (1 - side)
+    assert abs(boxes[:, 0] - boxes[:, 1]).mean() > 0.01  # top and left drawn independently
+
+
+def test_training_pipeline():
     means, stds = [(0.485, 0.456, 0.406), (0.5, 0.5, 0.5)], [(0.229, 0.224, 0.225), (0.5, 0.5, 0.5)]
-    crop = round(64 * math.sqrt(0.9))  # 61: the centre crop of 0.9 area
-    x = data.preprocess_images(img, crop, means, stds)
-    assert x.shape == (1, 6, crop, crop)
-    rgb = x[:, :3] * torch.tensor(stds[0]).view(1, 3, 1, 1) + torch.tensor(means[0]).view(1, 3, 1, 1)
-    torch.testing.assert_close(rgb, x[:, 3:] * 0.5 + 0.5)  # one image, normalised once per tower
-    torch.testing.assert_close(rgb[0, 0], torch.zeros(crop, crop), atol=1e-6, rtol=0)  # no red left
-    full = data.preprocess_images(img, 64, means[:1], stds[:1], center_crop=False) * 0.229 + 0.485
-    assert full[0, 0, 0, 0] > 0.9  # without the crop the frame is still there
     grey = np.full((8, 64, 64, 3), 128, np.uint8)
     g = torch.Generator().manual_seed(0)
     aug = data.preprocess_images(grey, 32, [(0, 0, 0)], [(1, 1, 1)], train=True, generator=g)
+    assert aug.shape == (8, 3, 32, 32)
     per_image = aug.mean((1, 2, 3))
-    assert torch.all((per_image - 128 / 255).abs() <= data.BRIGHTNESS + 1e-5) and per_image.std() > 0.01
+    assert torch.all((per_image - 128 / 255).abs() <= data.BRIGHTNESS + 1 / 255) and per_image.std() > 0.01
     assert torch.all(aug.std((2, 3)) < 1e-5)  # contrast, saturation and hue leave grey images flat
     rand = torch.rand(2, 3, 16, 16, generator=g)
     torch.testing.assert_close(data._hsv_to_rgb(data._rgb_to_hsv(rand)), rand, atol=1e-5, rtol=0)
     again = data.preprocess_images(grey, 32, [(0, 0, 0)], [(1, 1, 1)], train=True,
                                    generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(aug, again)  # seeded
+    scene = sample_images(64, 64)[1:]
+    crops = [data.preprocess_images(scene, 64, means, stds, train=True, generator=torch.Generator().manual_seed(k))
+             for k in range(2)]
+    assert not torch.equal(crops[0], crops[1])  # another draw, another crop
+    x = data.preprocess_images(scene, 64, means, stds)
+    rgb = x[:, :3] * torch.tensor(stds[0]).view(1, 3, 1, 1) + torch.tensor(means[0]).view(1, 3, 1, 1)
+    torch.testing.assert_close(rgb, x[:, 3:] * 0.5 + 0.5, atol=1e-6, rtol=0)  # one image, normalised once per tower
     with pytest.raises(data.DataError, match="uint8"):
         data.preprocess_images(grey.astype(np.float32), 32, means, stds)
     with pytest.raises(data.DataError, match="uint8"):
         data.preprocess_images(grey[..., 0], 32, means, stds)
 
 
-@pytest.mark.parametrize("shape, size", [((4, 3, 61, 61), 64), ((2, 3, 128, 128), 64), ((2, 3, 256, 256), 224),
-                                         ((2, 3, 50, 70), 32)])
-def test_bicubic_resize_matches_interpolate(shape, size):
-    """data.bicubic_resize (two matrix products) against F.interpolate: up and down, square or not."""
-    x = torch.rand(shape, generator=torch.Generator().manual_seed(0))
-    expected = F.interpolate(x, size=(size, size), mode="bicubic", antialias=True, align_corners=False)
-    torch.testing.assert_close(data.bicubic_resize(x, size), expected, atol=1e-6, rtol=0)
+def test_libero_demo_frames_reach_the_model_as_live_frames(tmp_path):
+    """A simulator frame stored in a demo file and the same frame rendered live during evaluation become the
+    same image: both rotated, JPEG round-tripped and Lanczos-resized to 224 (data.libero_frame)."""
+    import evaluate
+
+    rendered = sample_images(128, 128, seed=4)  # as stored: upside down, 128 px like LIBERO's official files
+    demo = {"obs": {"agentview_rgb": rendered, "eye_in_hand_rgb": rendered.copy()},
+            "actions": np.zeros((2, 7)), "dones": np.array([0, 1])}
+    data.write_libero_hdf5(tmp_path / "a_demo.hdf5", [demo], {"language_instruction": "a"})
+    suite = data.LiberoSuite(tmp_path)
+    assert suite.image_shape == (224, 224, 3)
+    env = evaluate.TaskEnv.__new__(evaluate.TaskEnv)  # the observation half of the adapter, without a simulator
+    env.image_size = data.LIBERO_IMAGE_SIZE
+    for t in range(2):
+        live = env.observe({"agentview_image": rendered[t]})["image"]
+        np.testing.assert_array_equal(suite.load([t])[0][0], live)
+    np.testing.assert_array_equal(data.LiberoSuite(tmp_path, image_size=None).load([0])[0][0], rendered[0][::-1, ::-1])
 
 
 # ----------------------------------------------------------------------------------------------------

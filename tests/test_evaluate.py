@@ -19,6 +19,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import data
 import evaluate  # noqa: E402
 
 
@@ -40,7 +41,7 @@ def read_lines(path):
 
 def test_rotate_180_is_openvla_flip():
     img = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
-    out = evaluate.rotate_180(img)
+    out = data.rotate_180(img)
     assert out.shape == img.shape and out.flags.c_contiguous
     for i, j in [(0, 0), (0, 4), (3, 0), (1, 2)]:
         np.testing.assert_array_equal(out[i, j], img[3 - i, 4 - j])
@@ -55,7 +56,7 @@ def test_jpeg_lanczos_resize_matches_reference():
     yy, xx = np.mgrid[0:256, 0:256]
     img = np.stack([xx, yy, (xx + yy) // 2], -1).astype(np.uint8)  # R grows to the right, G downwards
     img = np.clip(img.astype(int) + rng.integers(-20, 21, img.shape), 0, 255).astype(np.uint8)
-    out = evaluate.jpeg_lanczos_resize(img, 64)
+    out = data.jpeg_lanczos_resize(img, 64)
     assert out.shape == (64, 64, 3) and out.dtype == np.uint8
     # Reference written out: JPEG at quality 95 (tf.image.encode_jpeg's default), decode, lanczos to 64.
     buf = io.BytesIO()
@@ -87,11 +88,11 @@ def test_gripper_to_env_binarises_and_inverts():
 def test_libero_observation_pipeline_crops_nothing():
     """The env adapter rotates and JPEG-resizes the full frame; the 0.9 centre crop is the model's."""
     env = evaluate.TaskEnv.__new__(evaluate.TaskEnv)
-    env.jpeg_resize_to = 64
+    env.image_size = 64
     raw = np.random.default_rng(1).integers(0, 256, (256, 256, 3), dtype=np.uint8)
     obs = env.observe({"agentview_image": raw})
     np.testing.assert_array_equal(obs["frame"], raw[::-1, ::-1])
-    np.testing.assert_array_equal(obs["image"], evaluate.jpeg_lanczos_resize(raw[::-1, ::-1], 64))
+    np.testing.assert_array_equal(obs["image"], data.jpeg_lanczos_resize(raw[::-1, ::-1], 64))
 
 
 @pytest.fixture(scope="module")

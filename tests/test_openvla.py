@@ -30,13 +30,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the flat repo ro
 import openvla_fixture as of  # noqa: E402
 
 INSTRUCTIONS = ["Pick up the Ketchup and place it in the basket", "put the black bowl on the plate"]
-COLOURS = [(200, 30, 90), (15, 160, 240)]  # uniform images: every resize / centre crop keeps them exact
 IMAGE_HW = (40, 52)  # any size, not square: the model resizes to image_sizes itself
 ACTION_DIM = 7
 
 
-def uniform_images(colours) -> np.ndarray:  # (B, H, W, 3) uint8, upright
-    return np.stack([np.broadcast_to(np.array(c, np.uint8), (*IMAGE_HW, 3)) for c in colours]).copy()
+def scene_images(n: int = 2) -> np.ndarray:  # (n, H, W, 3) uint8, upright
+    """Non-uniform images, so that every resize and crop shows: noise over a colour gradient."""
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:IMAGE_HW[0], 0:IMAGE_HW[1]]
+    base = np.stack([xx * 4, yy * 5, (xx + yy) * 2], -1)
+    return np.stack([np.clip(base + rng.integers(-60, 61, base.shape) + 40 * k, 0, 255) for k in range(n)]).astype(np.uint8)
 
 
 def expected_tensor_count(dino_depth: int, siglip_depth: int, llm_layers: int) -> int:
@@ -82,16 +85,15 @@ def reference(ckpt_dir):
 
 @pytest.fixture(scope="session")
 def reference_actions(ckpt_dir, reference) -> dict:
-    """Per (colour, instruction): the reference's 7 greedy tokens and their OpenVLA un-normalisation."""
-    out = {"tokens": [], "pixel_values": []}
-    images = uniform_images(COLOURS)
-    for image, instruction in zip(images, INSTRUCTIONS):
-        pv = of.reference_pixel_values(ckpt_dir, image)
+    """Per (image, instruction): the reference's 7 greedy tokens, with OpenVLA's LIBERO centre crop ("tokens",
+    the fine-tuned checkpoint's default) and without ("uncropped", the base checkpoint's)."""
+    out = {"tokens": [], "uncropped": []}
+    for image, instruction in zip(scene_images(), INSTRUCTIONS):
         ids = torch.tensor([of.reference_prompt_ids(ckpt_dir, instruction)])
-        out["tokens"].append(of.reference_generate(reference, pv, ids, ACTION_DIM)[0].numpy())
-        out["pixel_values"].append(pv)
-    out["tokens"] = np.stack(out["tokens"])  # (2, 7)
-    return out
+        for key, crop in (("tokens", True), ("uncropped", False)):
+            pv = of.reference_pixel_values(ckpt_dir, image, center_crop=crop)
+            out[key].append(of.reference_generate(reference, pv, ids, ACTION_DIM)[0].numpy())
+    return {k: np.stack(v) for k, v in out.items()}  # (2, 7) each
 
 
 def stats(key: str) -> dict:
@@ -161,7 +163,6 @@ def test_config_json_preprocessor_and_statistics_fields(ckpt, ckpt_dir):
     assert config["llm_backbone_id"] == "llama2-7b-pure" and "auto_map" in config
     text = config["text_config"]
     assert text["vocab_size"] == 32064 and text["model_type"] == "llama"
-    assert "rms_norm_eps" not in text and "rope_theta" not in text  # implicit, as in openvla-7b: LlamaConfig defaults
     assert set(config["norm_stats"]) == {"bridge_orig", "fractal20220817_data"}
 
     pre = json.loads((ckpt_dir / "preprocessor_config.json").read_text())
@@ -177,6 +178,46 @@ def test_config_json_preprocessor_and_statistics_fields(ckpt, ckpt_dir):
     assert set(action) == {"mean", "std", "min", "max", "q01", "q99", "mask"}
     assert action["mask"] == [True] * 6 + [False] and {"num_transitions", "num_trajectories"} <= set(ds["libero_object_no_noops"])
     assert json.loads((ckpt_dir / "added_tokens.json").read_text()) == {"<PAD>": 32000}
+
+
+def test_text_config_is_the_converters(ckpt_dir):
+    """transformers 4.40.1 wrote only the fields that differ from LlamaConfig's defaults: openvla-7b's four."""
+    text = json.loads((ckpt_dir / "config.json").read_text())["text_config"]
+    assert text == {"model_type": "llama", "pad_token_id": 32000, "torch_dtype": "bfloat16", "vocab_size": 32064}
+
+
+def test_a_fully_written_text_config_with_grouped_query_attention_loads(tmp_path):
+    """A config that names every field (a later transformers writes them all) loads too, GQA included."""
+    info = of.make_openvla_checkpoint(tmp_path / "full", seed=1, llm_hidden=64, llm_heads=4, llm_kv_heads=2,
+                                      full_text_config=True, llm_backbone_id="mistral-v0.1-7b-pure")  # a GQA backbone
+    text = json.loads((tmp_path / "full" / "config.json").read_text())["text_config"]
+    assert (text["num_attention_heads"], text["num_key_value_heads"], text["hidden_size"]) == (4, 2, 64)
+    model = load_ours(tmp_path / "full")
+    assert (model.config.llm.heads, model.config.llm.kv_heads, model.config.llm.hidden) == (4, 2, 64)
+    g = torch.Generator().manual_seed(5)
+    pv = torch.randn(1, 6, info["image_size"], info["image_size"], generator=g)
+    ids = torch.tensor([of.reference_prompt_ids(tmp_path / "full", INSTRUCTIONS[0])])
+    with torch.no_grad():
+        ours = model(pv, ids).logits.float()
+    torch.testing.assert_close(ours, of.reference_forward(tmp_path / "full", pv, ids), rtol=0, atol=1e-3)
+
+
+@pytest.mark.parametrize("edit, pattern", [
+    ({"text_config": {"hidden_size": 4096}}, r"config\.json: text_config 'hidden_size' is 4096, but the weights have 128"),
+    ({"text_config": {"num_hidden_layers": 32}}, r"'num_hidden_layers' is 32, but the weights have 2"),
+    ({"text_config": {"num_attention_heads": 16}, "llm_backbone_id": "llama2-7b-pure"},
+     r"'num_attention_heads' is 16, but llm_backbone_id 'llama2-7b-pure' has 32"),
+    ({"llm_backbone_id": "llama2-13b-pure"}, r"config\.json: text_config: .*heads 40"),  # 13B's 40 heads: 128 / 40
+])
+def test_config_fields_that_contradict_the_weights_are_named(edit, pattern, ckpt_dir, tmp_path):
+    bad = tmp_path / "bad_config"
+    shutil.copytree(ckpt_dir, bad)
+    config = json.loads((bad / "config.json").read_text())
+    config["text_config"].update(edit.pop("text_config", {}))
+    config.update(edit)
+    (bad / "config.json").write_text(json.dumps(config))
+    with raises_naming(pattern):
+        load_ours(bad)
 
 
 def test_sentencepiece_model_has_llama2_ids(ckpt, ckpt_dir):
@@ -286,10 +327,22 @@ def test_logits_equal_the_reference_composition(ckpt, ckpt_dir, model, reference
     torch.testing.assert_close(ours, ref, rtol=0, atol=1e-3)
 
 
+def test_pixels_equal_openvlas_for_both_kinds_of_checkpoint(ckpt_dir, pretrained_dir, model):
+    """A fine-tune crops as run_libero_eval.py does, the base model does not; then the HF processor's pixels."""
+    images = scene_images()
+    base = load_ours(pretrained_dir)
+    torch.testing.assert_close(base.preprocess(images), of.reference_pixel_values(pretrained_dir, images, center_crop=False),
+                               atol=1e-6, rtol=0)
+    ours, ref = model.preprocess(images), of.reference_pixel_values(ckpt_dir, images, center_crop=True)
+    levels = (ours - ref)[:, 3:] * 0.5 * 255  # SigLIP's channels: std 0.5, in uint8 levels
+    assert levels.abs().max() <= 1 + 1e-3 and (levels.abs() > 0.5).float().mean() < 1e-3  # float32 rounding order only
+    assert not torch.allclose(ours, base.preprocess(images))  # the crop does change the pixels
+
+
 def test_greedy_actions_equal_the_reference(ckpt_dir, model, reference_actions):
     """One observation at a time (OpenVLA's only mode). Distinct action ids give distinct values here
     (q01 < q99 on masked dims; the gripper is the bin centre itself), so equal actions = equal tokens."""
-    images = uniform_images(COLOURS)
+    images = scene_images()
     for i, instruction in enumerate(INSTRUCTIONS):
         ours = model.predict_action(images[i:i + 1], [instruction], unnorm_key=of.FINETUNE_KEY)
         expected = of.reference_unnormalize(reference_actions["tokens"][i], stats(of.FINETUNE_KEY))
@@ -299,13 +352,13 @@ def test_greedy_actions_equal_the_reference(ckpt_dir, model, reference_actions):
 
 def test_batched_prediction_equals_one_at_a_time(model, reference_actions):
     """The two prompts differ in length, so the batch needs padding that changes nothing."""
-    ours = model.predict_action(uniform_images(COLOURS), INSTRUCTIONS, unnorm_key=of.FINETUNE_KEY)
+    ours = model.predict_action(scene_images(), INSTRUCTIONS, unnorm_key=of.FINETUNE_KEY)
     expected = np.stack([of.reference_unnormalize(t, stats(of.FINETUNE_KEY)) for t in reference_actions["tokens"]])
     np.testing.assert_allclose(ours, expected, rtol=0, atol=1e-5)
 
 
 def test_single_observation_gives_one_action(model, reference_actions):
-    image = uniform_images(COLOURS[:1])[0]  # (H, W, 3)
+    image = scene_images()[:1][0]  # (H, W, 3)
     ours = model.predict_action(image, INSTRUCTIONS[0], unnorm_key=of.FINETUNE_KEY)
     assert ours.shape == (ACTION_DIM,)
     np.testing.assert_allclose(ours, of.reference_unnormalize(reference_actions["tokens"][0], stats(of.FINETUNE_KEY)),
@@ -318,7 +371,7 @@ def test_single_observation_gives_one_action(model, reference_actions):
 
 
 def test_suite_name_resolves_to_its_no_noops_statistics(model, reference_actions):
-    image, tokens = uniform_images(COLOURS[:1]), reference_actions["tokens"][0]
+    image, tokens = scene_images()[:1], reference_actions["tokens"][0]
     by_suite = model.predict_action(image, INSTRUCTIONS[:1], unnorm_key="libero_object")
     by_key = model.predict_action(image, INSTRUCTIONS[:1], unnorm_key="libero_object_no_noops")
     expected = of.reference_unnormalize(tokens, stats("libero_object_no_noops"))
@@ -334,7 +387,7 @@ def test_exact_key_wins_over_no_noops(ckpt_dir, tmp_path, reference_actions):
     plain["action"]["q99"] = [q + 0.5 for q in plain["action"]["q99"]]  # different from the _no_noops ones
     (d / "dataset_statistics.json").write_text(json.dumps({"libero_object": plain, **of.FINETUNE_NORM_STATS}))
     model = load_ours(d)
-    image, tokens = uniform_images(COLOURS[:1]), reference_actions["tokens"][0]
+    image, tokens = scene_images()[:1], reference_actions["tokens"][0]
     np.testing.assert_allclose(model.predict_action(image, INSTRUCTIONS[:1], unnorm_key="libero_object")[0],
                                of.reference_unnormalize(tokens, plain["action"]), rtol=0, atol=1e-5)
     np.testing.assert_allclose(model.predict_action(image, INSTRUCTIONS[:1], unnorm_key="libero_object_no_noops")[0],
@@ -343,17 +396,18 @@ def test_exact_key_wins_over_no_noops(ckpt_dir, tmp_path, reference_actions):
 
 def test_unknown_unnorm_key_lists_the_available_ones(model):
     with pytest.raises((KeyError, ValueError), match=r"libero_goal[\s\S]*libero_object_no_noops"):
-        model.predict_action(uniform_images(COLOURS[:1]), INSTRUCTIONS[:1], unnorm_key="libero_goal")
+        model.predict_action(scene_images()[:1], INSTRUCTIONS[:1], unnorm_key="libero_goal")
 
 
 def test_pretrained_layout_reads_config_norm_stats(pretrained_dir, reference_actions):
     """openvla-7b: no dataset_statistics.json; config.json norm_stats has several keys, so none is ambiguous."""
     model = load_ours(pretrained_dir)
-    image = uniform_images(COLOURS[:1])
+    image = scene_images()[:1]
     with pytest.raises((KeyError, ValueError), match=r"bridge_orig[\s\S]*fractal20220817_data"):
         model.predict_action(image, INSTRUCTIONS[:1])
+    assert model.config.center_crop is False  # the base model acts on the whole frame; fine-tunes crop
     ours = model.predict_action(image, INSTRUCTIONS[:1], unnorm_key="bridge_orig")
-    np.testing.assert_allclose(ours[0], of.reference_unnormalize(reference_actions["tokens"][0], stats("bridge_orig")),
+    np.testing.assert_allclose(ours[0], of.reference_unnormalize(reference_actions["uncropped"][0], stats("bridge_orig")),
                                rtol=0, atol=1e-5)
 
 
@@ -400,11 +454,13 @@ def test_index_pointing_at_the_wrong_shard_fails_naming_the_key(ckpt_dir, tmp_pa
 def test_edit_checkpoint_keeps_the_index_consistent(ckpt_dir, tmp_path):
     """The damage helper itself: only the named change, index and total_size in sync."""
     key = "projector.fc2.bias"
-    bad = of.edit_checkpoint(ckpt_dir, tmp_path / "edited", replace={key: torch.zeros(65)}, drop=["projector.fc3.bias"])
+    width = of.read_checkpoint_tensors(ckpt_dir)[key].shape[0]  # the LLM width: fc2 and fc3 biases have it
+    bad = of.edit_checkpoint(ckpt_dir, tmp_path / "edited", replace={key: torch.zeros(width + 1)},
+                             drop=["projector.fc3.bias"])
     tensors = of.read_checkpoint_tensors(bad)
     index = json.loads((bad / "model.safetensors.index.json").read_text())
     assert set(tensors) == set(index["weight_map"]) == set(of.read_checkpoint_tensors(ckpt_dir)) - {"projector.fc3.bias"}
-    assert tensors[key].shape == (65,)
+    assert tensors[key].shape == (width + 1,)
     assert index["metadata"]["total_size"] == sum(t.numel() * t.element_size() for t in tensors.values())
     n_before = sum(t.numel() for t in of.read_checkpoint_tensors(ckpt_dir).values())
-    assert sum(t.numel() for t in tensors.values()) == n_before - 64 + 1  # fc3.bias (64) gone, fc2.bias 64 -> 65
+    assert sum(t.numel() for t in tensors.values()) == n_before - width + 1  # fc3.bias gone, fc2.bias one longer
