@@ -916,7 +916,9 @@ class MetaVLA(nn.Module):
     @torch.no_grad()
     def predict_action(self, images, instructions, unnorm_key=None, return_plan=False):
         """Greedy actions for a batch of observations: images uint8 (B, H, W, 3) upright (or one (H, W, 3))
-        and instructions (a list, or one string). Returns un-normalised actions (B, A) (or (A,)) in the
+        and instructions (a list, or one string), any size: the pixels are OpenVLA's for that frame (the centre
+        crop when config.center_crop, see from_pretrained, then the HF processor's resize). Returns
+        un-normalised actions (B, A) (or (A,)) in the
         dataset's convention (LIBERO: gripper 1 = open, 0 = close; the environment adapter maps it back).
         With plan tokens (config.plan_tokens = n) the plan is decoded first; `return_plan` also returns its
         token ids, (B, n) (or (n,)).
@@ -993,9 +995,13 @@ class MetaVLA(nn.Module):
 
     @classmethod
     def from_pretrained(cls, path, dtype=None, device="cpu", **overrides) -> MetaVLA:
-        """Load our checkpoint directory, or an OpenVLA HF directory unchanged, or a hub id (downloaded
+        """Load our checkpoint directory, or an OpenVLA HF directory unchanged, or `hf:org/name` (downloaded
         into the hub cache when huggingface_hub is installed and online). `overrides` change config
-        fields that do not touch stored weights (e.g. center_crop)."""
+        fields that do not touch stored weights (e.g. center_crop).
+
+        The centre crop of 0.9 area: on for OpenVLA's LIBERO fine-tunes (a dataset_statistics.json beside the
+        weights; run_libero_eval.py's center_crop=True) and for our own runs trained with crops; off for the
+        base openvla-7b, whose predict_action sees the whole frame."""
         path = loading.resolve_path(path)
         config_json = loading.read_json(path / "config.json")
         if "metavla" in config_json:
