@@ -726,7 +726,8 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="evaluate.py", description="Roll out a policy in the toy world or in LIBERO; print success rates.")
     a = p.add_argument
-    a("--checkpoint", metavar="DIR", help="checkpoint directory (ours or an OpenVLA HF directory) or a hub id")
+    a("--checkpoint", metavar="DIR", help="checkpoint directory (ours or an OpenVLA HF directory), or hf:org/name "
+                                          "to download it from the Hugging Face hub (only the hf: prefix downloads)")
     a("--suite", metavar="NAME[,NAME]", required=True, help=f"one or more of: {ALL_SUITE_NAMES}")
     a("--tasks", metavar="I,J,K", help="task indices, e.g. 0,3,7 (default: every task of each suite)")
     a("--trials", metavar="N", type=int, default=DEFAULT_TRIALS,
@@ -772,7 +773,7 @@ def evaluate(argv=None) -> dict:
     else:
         if not args.checkpoint:
             raise EvalError("--checkpoint DIR is required with --policy vla")
-        import loading  # the same rule as MetaVLA.from_pretrained: a local directory, or org/name from the hub
+        import loading  # the same rule as MetaVLA.from_pretrained: a local directory, or hf:org/name from the hub
 
         try:
             checkpoint = str(loading.resolve_path(args.checkpoint).resolve())
@@ -790,9 +791,12 @@ def evaluate(argv=None) -> dict:
         raise
     except Exception as e:  # e.g. a LIBERO config.yaml that points at missing files
         raise EvalError(f"--suite {args.suite}: {one_line(e)}") from None
-    import torch
+    import metavla
 
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = str(metavla.torch_device(args.device))
+    except ValueError as e:
+        raise EvalError(f"--device {e}") from None
     threads = max(1, (os.cpu_count() or 1) // args.workers) if args.workers > 1 else None
     spec = RunSpec(args.policy, checkpoint, device, args.seed, args.max_steps, args.wrong_instruction, args.unnorm_key,
                    args.envs_per_worker, args.video_dir, args.video_trials, threads,
@@ -819,7 +823,14 @@ def run_all(spec: RunSpec, pending: list, records: dict, results: Path, workers:
     """Run the pending episodes, appending one flushed JSON line per finished episode, with a progress bar."""
     from tqdm import tqdm
 
-    policy = make_policy(spec) if pending and workers == 1 else None  # a bad checkpoint fails before the bar
+    policy = None
+    if pending and workers == 1:  # a bad checkpoint fails before the bar, in one line
+        try:
+            policy = make_policy(spec)
+        except EvalError:
+            raise
+        except (ValueError, RuntimeError, OSError) as e:  # CheckpointError, a config torch refuses, a bad file
+            raise EvalError(f"--checkpoint {spec.checkpoint}: {one_line(e)}") from None
     results.parent.mkdir(parents=True, exist_ok=True)
     bar = tqdm(total=total, initial=total - len(pending), unit="episode", file=sys.stderr, dynamic_ncols=True,
                mininterval=0.5 if sys.stderr.isatty() else 10.0)
@@ -848,9 +859,12 @@ def run_all(spec: RunSpec, pending: list, records: dict, results: Path, workers:
 
 def main(argv=None) -> int:
     """Exit status: 0 done, 1 some episodes did not run (a worker died), 2 bad input or setup, 130 interrupted."""
+    import data
+    import loading
+
     try:
         summary = evaluate(argv)
-    except EvalError as e:
+    except (EvalError, data.DataError, loading.CheckpointError) as e:  # bad input, named in one line
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

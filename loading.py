@@ -7,7 +7,8 @@ What lives here (metavla.py calls it; it holds no model code):
   2. `load_into`: build a model on the meta device, then fill every parameter from the files through an
      explicit key table: each checkpoint key is consumed or skipped *by name*; a key that is unexpected,
      missing or of the wrong shape is an error naming it (STYLE.md, principle 5);
-  3. atomic checkpoint directories (write into a temporary directory, then rename);
+  3. crash-safe checkpoint directories (write beside, then a swap of renames that a crash at any point
+     leaves recoverable) and `hf:` hub ids;
   4. the OpenVLA HF directory (`openvla/openvla-7b` and its LIBERO fine-tunes, REFERENCE s.3): config
      mapping, the timm-id table and the key table.
 
@@ -119,13 +120,26 @@ def save_tensors(tensors: dict, path: Path) -> None:
     save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(path))
 
 
-def load_tensors(path: Path, names) -> dict:
+def load_tensors(path: Path, names=None) -> dict:
+    """The tensors `names` of one safetensors file (None: all of them), each checked to be finite."""
     header, start = read_header(path)
+    names = list(header) if names is None else names
     missing = [n for n in names if n not in header]
     if missing:
         raise CheckpointError(f"{path}: missing tensors {missing}")
     with open(path, "rb") as f:
-        return {n: read_tensor(f, header[n], start) for n in names}
+        return {n: check_finite(read_tensor(f, header[n], start), path, n) for n in names}
+
+
+FINITE_CHUNK = 1 << 24  # elements per slice of check_finite's mask: 16 MB, small beside the weights (section 1)
+
+
+def check_finite(t: torch.Tensor, file, key: str) -> torch.Tensor:
+    """`t`, refused by file and key when it holds a NaN or an infinity: such a model still acts, and its
+    evaluation reads as a quiet 0 % rather than an error. Checked in slices, so the mask stays small."""
+    if t.is_floating_point() and not all(bool(torch.isfinite(part).all()) for part in t.reshape(-1).split(FINITE_CHUNK)):
+        raise CheckpointError(f"{file}: key '{key}' holds NaN or infinite values, expected finite numbers")
+    return t
 
 
 def save_sharded(state: dict, path: Path, max_shard_bytes: int) -> None:
@@ -221,7 +235,7 @@ def load_into(build, files: list[Path], table, dtype, device) -> nn.Module:
                 want = tuple(params[name].shape)
                 if tuple(info["shape"]) != want:
                     raise CheckpointError(f"{file.name}: key '{key}' has shape {tuple(info['shape'])}, the model expects {want}")
-                t = read_tensor(f, info, start)
+                t = check_finite(read_tensor(f, info, start), file, key)
                 t = t.to(device=device, dtype=dtype if t.is_floating_point() else t.dtype)
                 _assign(model, name, t)
                 filled.add(name)
@@ -269,45 +283,94 @@ def _tie_shared(model, params, filled):
 
 
 # ----------------------------------------------------------------------------------------------------
-# 3. Atomic directories and hub ids
+# 3. Crash-safe checkpoint directories and hub ids
+#
+# A checkpoint directory PATH = DIR/NAME (say runs/tiny/checkpoint) is replaced in five steps. Each step that
+# moves a directory is one rename, atomic on one file system: a crash leaves it done or not done.
+#   1. `write` fills a fresh DIR/.NAME.tmp-XXXX. Until `write` returns it may be half written: never read.
+#   2. the finished tmp is renamed .NAME.new: a complete checkpoint from this instant on (the rename is the
+#      marker that says "complete"; a marker file would say the same, and then stay in the checkpoint);
+#   3. PATH, if there is one, is renamed .NAME.old;
+#   4. .NAME.new is renamed PATH;
+#   5. .NAME.old is removed.
+# Why this is safe: a rename only ever puts a complete directory at PATH or at .NAME.new, and PATH is missing
+# only between steps 3 and 4, when .NAME.new exists. So whichever step a crash interrupts, PATH or .NAME.new holds a
+# complete checkpoint (once one was ever saved), and `recover_directory` finishes an interrupted swap by
+# renaming .NAME.new (else .NAME.old, the previous good copy) to PATH. Readers call it before they read; the
+# next save calls it too, then removes what a crash left beside PATH. Only the saving process (train.py's
+# rank 0) removes anything, as a reader may run while a save is still writing its tmp.
+
+
+def _beside(path: Path, kind: str) -> Path:
+    """.NAME.new or .NAME.old, in PATH's parent."""
+    return path.parent / f".{path.name}.{kind}"
+
+
+def recover_directory(path) -> Path:
+    """Finish a swap that a crash interrupted (PATH missing): .NAME.new, else .NAME.old, becomes PATH."""
+    path = Path(path)
+    if path.exists():
+        return path
+    for spare in (_beside(path, "new"), _beside(path, "old")):
+        if spare.is_dir():
+            with contextlib.suppress(FileNotFoundError):  # another reader moved it first: PATH is there now
+                os.rename(spare, path)
+            break
+    return path
 
 
 def atomic_directory(path, write) -> Path:
-    """Run `write(tmp)` on a fresh temporary directory beside `path`, then move it into place. A crash
-    during `write` leaves any previous `path` untouched; the old copy is removed only after the swap."""
+    """Run `write(tmp)` on a fresh temporary directory beside `path`, then swap it into place (the five steps
+    above). Leftovers of an earlier crash (tmp directories, a .new or .old beside a complete PATH) go first."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    recover_directory(path)
+    new, old = _beside(path, "new"), _beside(path, "old")
+    for leftover in [*path.parent.glob(f".{path.name}.tmp-*"), new, old]:
+        shutil.rmtree(leftover, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
     try:
         write(tmp)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    old = None
+    os.rename(tmp, new)
     if path.exists():
-        old = path.parent / f".{path.name}.old-{os.getpid()}"
-        shutil.rmtree(old, ignore_errors=True)
         os.rename(path, old)
-    os.rename(tmp, path)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    os.rename(new, path)
+    shutil.rmtree(old, ignore_errors=True)
     return path
 
 
+HUB_PREFIX = "hf:"  # hf:org/name downloads from the Hugging Face hub; nothing else does
+HUB_ID = r"[\w.-]+/[\w.-]+"
+
+
 def resolve_path(path) -> Path:
-    """A local directory as is; `org/name` through huggingface_hub (an explicit download the user asked for)."""
-    p = Path(path)
+    """A local checkpoint directory as is (after `recover_directory`); `hf:org/name` downloaded through
+    huggingface_hub. Only the prefix downloads: a mistyped local path such as runs/tny looks like org/name
+    too, and must not fetch a stranger's model."""
+    text = str(path)
+    if text.startswith(HUB_PREFIX):
+        repo = text[len(HUB_PREFIX):]
+        if not re.fullmatch(HUB_ID, repo) or repo.startswith("."):
+            raise CheckpointError(f"{text}: expected hf:org/name, a model id on the Hugging Face hub")
+        try:
+            from huggingface_hub import snapshot_download
+        except ImportError:
+            raise CheckpointError(f"{text}: downloading needs huggingface_hub (pip install huggingface_hub)") from None
+        try:
+            return Path(snapshot_download(repo))
+        except Exception as e:  # offline, no such repository, no access
+            first = (str(e).strip().splitlines() or [""])[0]
+            raise CheckpointError(f"{text}: download failed ({type(e).__name__}: {first})") from None
+    p = recover_directory(path)
     if p.is_dir():
         return p
     if p.exists():
         raise CheckpointError(f"{p}: expected a checkpoint directory, found a file")
-    if re.fullmatch(r"[\w.-]+/[\w.-]+", str(path)) and not str(path).startswith("."):
-        try:
-            from huggingface_hub import snapshot_download
-        except ImportError:
-            raise CheckpointError(f"{path}: no such directory; to download it from the hub, pip install huggingface_hub") from None
-        return Path(snapshot_download(str(path)))
-    raise CheckpointError(f"{path}: no such checkpoint directory")
+    looks_like_hub = re.fullmatch(HUB_ID, text) and not text.startswith(".")
+    raise CheckpointError(f"{p}: no such directory" + (f" (a hub model is written hf:{text})" if looks_like_hub else ""))
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -1068,3 +1068,21 @@ def unnormalize(actions, stats) -> np.ndarray:
     import data
 
     return data.unnormalize_actions(actions, stats)
+
+
+def torch_device(name: str | None) -> torch.device:
+    """A device name from the command line -> torch.device: cpu, cuda or cuda:N, CUDA only where torch finds
+    it; None = cuda if available, else cpu. A ValueError names what was wrong, before any weights load."""
+    if not name:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:  # torch's own message lists every device type it knows
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name}: expected cpu, cuda or cuda:N")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{name}: torch finds no CUDA device (torch.cuda.is_available() is False); use cpu")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise ValueError(f"{name}: torch finds {torch.cuda.device_count()} CUDA device(s)")
+    return device

@@ -627,9 +627,10 @@ class Renderer:
 LOOKS = tuple(GAP)  # the gripper's three looks as class indices: open 0, holding 1, closed 2
 
 
-def patch_targets(world: ToyWorld, frame: int, crop: int, grid: int):
-    """Per-patch targets of one front-camera scene: the model sees the centred `crop` px square of a `frame` px
-    render, resized and cut into grid x grid patches (data.preprocess_images at evaluation).
+def patch_targets(world: ToyWorld, frame: int, grid: int, box=(0.0, 0.0, 1.0, 1.0)):
+    """Per-patch targets of one front-camera scene: the model sees the part `box` (y1, x1, y2, x2, fractions as
+    TF's crop_and_resize takes them: data.crop_boxes) of a `frame` px render, resampled to `frame` px and cut
+    into grid x grid patches (data.preprocess_images at evaluation).
     -> present (P, 1 + K) float32: slot 0 a gripper, slot 1 + k an object of kind k, centred in patch p;
        xy (P, 1 + K, 2) float32: its table position (0 where absent; one of two alike in one patch);
        look (P,) int64: the gripper's look in the patch of its centre, -100 (ignored) elsewhere.
@@ -637,7 +638,8 @@ def patch_targets(world: ToyWorld, frame: int, crop: int, grid: int):
     if world.task.view != "front":
         raise ValueError(f"{world.task.name}: patch targets exist for the front camera only, not {world.task.view!r}")
     m, b = CAMERAS["front"]
-    top = (frame - crop) // 2
+    start = np.array(box[:2]) * (frame - 1)  # (row, col): the input index output pixel 0 samples
+    span = (np.array(box[2:]) - np.array(box[:2])) * (frame - 1)  # input indices from first to last output pixel
     things = [(0, xy, LOOKS.index(gripper_look(world, k))) for k, xy in enumerate(world.arm)]
     things += [(1 + int(kind), xy, -100) for j, (xy, kind) in enumerate(zip(world.pos, world.kinds))
                if j not in world.held]
@@ -645,8 +647,9 @@ def patch_targets(world: ToyWorld, frame: int, crop: int, grid: int):
     xy_out = np.zeros(present.shape + (2,), np.float32)
     look = np.full(grid * grid, -100, np.int64)
     for slot, xy, how in things:
-        centre = np.floor((xy @ m.T + b) * frame) + 0.5  # the upright pixel its sprite is pasted on (Renderer.pixels)
-        row, col = np.clip((centre - top) * grid // crop, 0, grid - 1).astype(int)
+        pixel = np.floor((xy @ m.T + b) * frame)  # the upright pixel its sprite is pasted on (Renderer.pixels)
+        out = (pixel - start) / span * (frame - 1)  # where crop_and_resize puts it in the model's frame
+        row, col = np.clip(np.floor((out + 0.5) * grid / frame), 0, grid - 1).astype(int)
         present[row * grid + col, slot] = 1
         xy_out[row * grid + col, slot] = xy
         if slot == 0:

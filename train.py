@@ -25,18 +25,23 @@ asks where to go before the VLA steps instead. The step computes the LM head onl
 (`MetaVLA.forward(all_logits=False)`), and the tiny run's closed loop steps a suite's episodes together.
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
-Checkpoints are the directory of DESIGN.md, written atomically; `--resume` restores optimiser, step, RNG
-and bank state, so a resumed CPU run ends with exactly the weights of an uninterrupted one.
+Checkpoints are the directory of DESIGN.md, swapped into place so that a crash at any point leaves one
+(loading.atomic_directory); `--resume` restores optimiser, step, RNG and bank state, so a resumed CPU run ends
+with exactly the weights of an uninterrupted one. A run never writes over another: a non-empty --out needs
+--resume or --overwrite. Bad input (flags, data, checkpoints) is refused in one line before anything trains,
+and a non-finite loss or weight ends the run without saving.
 """
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import random
+import shutil
 import sys
 import time
 from dataclasses import dataclass, fields
@@ -49,6 +54,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import data
+import evaluate
 import loading
 import metavla as mv
 import toy_world
@@ -66,8 +72,8 @@ class TrainConfig:
     each: str = ""  # one suite as the only target (the "EACH" ablation); "" = all suites
     data: str = ""  # a directory of LIBERO-layout suites (one sub-directory of *_demo.hdf5 per suite)
     aux_data: str = ""  # real auxiliary tasks: every LeRobot v2 folder / *_demo.hdf5 in it (instead of --aux)
-    init: str = ""  # start from a checkpoint directory (ours, or OpenVLA's HF layout)
-    out: str = "runs/metavla"
+    init: str = ""  # start from a checkpoint directory (ours, or OpenVLA's HF layout), or hf:org/name from the hub
+    out: str = "runs/metavla"  # must be empty or new: --resume continues the run in it, --overwrite replaces it
     max_steps: int = 75_000  # paper: 75K steps for every MetaVLA variant
     batch_size: int = 16  # per device; paper: 16 x 8 GPUs = 128
     lr: float = 5e-4  # OpenVLA finetune.py / paper table of hyperparameters, constant
@@ -98,6 +104,23 @@ class TrainConfig:
             raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
         if self.K < 1 or self.b_C < 1 or self.batch_size < 1 or self.vision_batch_size < 1:
             raise ValueError("--K, --b-C, --batch-size and --vision-batch-size must be positive")
+        if self.max_steps < 1:  # 0 steps would save a checkpoint of a step that never ran
+            raise ValueError(f"--max-steps must be at least 1, got {self.max_steps}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"--lr must be a positive number, got {self.lr}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"--weight-decay must be 0 or more, got {self.weight_decay}")
+        if self.log_every < 1 or self.save_every < 0:
+            raise ValueError(f"--log-every must be at least 1 and --save-every 0 (only at the end) or more, got "
+                             f"{self.log_every} and {self.save_every}")
+        if self.lora_rank < 0 or not 0.0 <= self.lora_dropout < 1.0:
+            raise ValueError(f"--lora-rank must be 0 (none) or more and --lora-dropout in [0, 1), got {self.lora_rank} "
+                             f"and {self.lora_dropout}")
+        # The closing evaluation (closed_loop) runs the toy suites, whose tasks have N_INIT_STATES initial states
+        # each; evaluate.py refuses more trials than that, but only once training is over.
+        if not 0 <= self.eval_trials <= toy_world.N_INIT_STATES:
+            raise ValueError(f"--eval-trials must be 0 (none) to {toy_world.N_INIT_STATES} (the toy tasks' initial "
+                             f"states), got {self.eval_trials}")
         if self.plan_tokens not in (0, *PLAN_LAYOUTS):
             raise ValueError("--plan-tokens must be 0 (none), " + ", ".join(f"{n} ({what})" for n, what in PLAN_LAYOUTS.items())
                              + f"; got {self.plan_tokens}")
@@ -131,6 +154,24 @@ class TrainError(ValueError):
     """A bad flag combination or missing input; train.py prints it as one line and exits non-zero."""
 
 
+# train.py's own errors, each printed as one line by `main`: this file's, the data's, a checkpoint's, and the
+# closing evaluation's
+ERRORS = (TrainError, data.DataError, loading.CheckpointError, evaluate.EvalError)
+
+
+@contextlib.contextmanager
+def input_checks():
+    """The checks of the input before training: a ValueError or RuntimeError raised in them (a bad model flag
+    that torch or MAR refuses, a device string) is bad input too, and becomes one line. Later, in the training
+    loop, such an error is a bug and keeps its traceback."""
+    try:
+        yield
+    except ERRORS:
+        raise
+    except (ValueError, RuntimeError) as e:
+        raise TrainError((str(e).strip().splitlines() or [type(e).__name__])[0]) from None
+
+
 # ----------------------------------------------------------------------------------------------------
 # Command line: flags generated from the dataclass fields
 
@@ -144,6 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tiny", action="store_true", help="the laptop run: toy world, tiny model, CPU-sized defaults")
     p.add_argument("--resume", default="", help="continue the run in this output directory")
+    p.add_argument("--overwrite", action="store_true",
+                   help="train afresh in a non-empty --out: the old run's files there (checkpoint/, metrics.jsonl, "
+                        "curves.png, ...) are removed at the start, when this run first writes to --out (after its "
+                        "input checks and stages 0 and 1); a run refused before that leaves them")
     p.add_argument("--device", default="", help="cpu | cuda | cuda:N (default: cuda when available)")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice); 1 helps on a busy machine")
@@ -155,13 +200,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+FLAG_HELP = {  # the flags whose default alone does not say what they take
+    "init": "start from this checkpoint directory (ours, or OpenVLA's HF layout), or hf:org/name to download it "
+            "from the Hugging Face hub (only the hf: prefix downloads)",
+    "out": "the run's directory: new or empty (--resume continues the run in it, --overwrite replaces it)",
+}
+
+
 def _add_flag(p, name, type_name, default):
     flag = "--" + name.replace("_", "-")
+    help = f"{FLAG_HELP[name]} " if name in FLAG_HELP else ""
     if type_name in ("bool", bool):
-        p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=f"(default {default})")
+        p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=f"{help}(default {default})")
     else:
         kind = {"int": int, "float": float, "str": str}[type_name if isinstance(type_name, str) else type_name.__name__]
-        p.add_argument(flag, type=kind, default=None, help=f"(default {default})")
+        p.add_argument(flag, type=kind, default=None, help=f"{help}(default {default})")
 
 
 # 3 specials + 256 bytes + 30 kind names and HERE_PIECE (section "Plans") + the prompt templates' fixed parts
@@ -234,14 +287,27 @@ def load_suites(cfg: TrainConfig, tiny: bool):
                 aux[entry.name.removesuffix("_demo.hdf5")] = data.LiberoSuite(entry)
         if not aux:
             raise TrainError(f"--aux-data {aux_root}: no LeRobot folders (meta/info.json) or *_demo.hdf5 files inside")
-        return suites, aux
-    aux_root = root / data.TOY_AUX
-    for name in data.aux_tasks(cfg.aux):
-        file = aux_root / f"{name}_demo.hdf5"
-        if not file.exists():
-            raise TrainError(f"--aux {cfg.aux}: no demos for auxiliary task {name!r} ({file} is missing)")
-        aux[name] = data.LiberoSuite(file)
+    else:
+        aux_root = root / data.TOY_AUX
+        for name in data.aux_tasks(cfg.aux):
+            file = aux_root / f"{name}_demo.hdf5"
+            if not file.exists():
+                raise TrainError(f"--aux {cfg.aux}: no demos for auxiliary task {name!r} ({file} is missing)")
+            aux[name] = data.LiberoSuite(file)
+    same_frame_size(root, suites, "--aux-data" if cfg.aux_data else "--aux", aux)
     return suites, aux
+
+
+def same_frame_size(root: Path, suites: dict, aux_flag: str, aux: dict) -> None:
+    """A run's datasets have frames of one size: a batch stacks frames of several suites (the context bank and
+    stage 0 too), which takes them alike. Refused while loading, naming two datasets and their sizes."""
+    named = [(f"suite {n}", ds) for n, ds in suites.items()] + [(f"{aux_flag} task {n}", ds) for n, ds in aux.items()]
+    first_name, first = named[0]
+    for name, ds in named[1:]:
+        if tuple(ds.image_shape) != tuple(first.image_shape):
+            (h, w), (h2, w2) = first.image_shape[:2], ds.image_shape[:2]
+            raise TrainError(f"--data {root}: {first_name} has {h}x{w} frames, {name} has {h2}x{w2}; one run takes "
+                             "one frame size")
 
 
 def target_suites(cfg: TrainConfig, suites: dict) -> dict:
@@ -390,18 +456,28 @@ def refresh_context(model: mv.MetaVLA, bank, chunk: int = 64) -> dict:
 XY_WEIGHT = 10.0  # the position L1 (table units; 0.02 is 1.3 px) next to the BCE and CE terms (nats)
 
 
-def vision_samples(suites: dict, flag: str = "--vision-steps") -> tuple:
-    """Every frame of the toy datasets (target suites, or auxiliary tasks) as (dataset, index, world of its task,
-    stored state), and the set of object kinds their scenes hold. `flag`: the stage that asks, named when a
-    dataset is not a toy one."""
-    samples, worlds, kinds = [], {}, set()
+def require_toy(suites: dict, flag: str) -> dict:
+    """{dataset: its toy suite}, or `flag` refused in one line when a dataset is not a toy one (train() asks
+    before any stage trains, in the order the stages run)."""
     aux_tasks = {t.name for t in toy_world.SUITES[toy_world.TOY_AUX]}  # an auxiliary dataset is one task
-    for name, ds in suites.items():
+    found = {}
+    for name in suites:
         suite = toy_world.TOY_AUX if name in aux_tasks else name
         if suite not in toy_world.SUITES or name == toy_world.TOY_AUX:
             raise TrainError(f"{flag}: {name} is not a toy-world dataset; stages 0 and 1 and the plan tokens learn from "
                              "toy-world states (real models come pre-trained and emit actions alone: use --vision-steps 0 "
                              "--plan-tokens 0)")
+        found[name] = suite
+    return found
+
+
+def vision_samples(suites: dict, flag: str = "--vision-steps") -> tuple:
+    """Every frame of the toy datasets (target suites, or auxiliary tasks) as (dataset, index, world of its task,
+    stored state), and the set of object kinds their scenes hold. `flag`: the stage that asks, named when a
+    dataset is not a toy one."""
+    samples, worlds, kinds = [], {}, set()
+    for name, suite in require_toy(suites, flag).items():
+        ds = suites[name]
         tasks = {t.name: t for t in toy_world.SUITES[suite]}
         first = 0
         for episode in ds.episodes:
@@ -423,7 +499,7 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
         raise TrainError(f"--vision-steps: stage 0 pre-trains a single tower (the tiny model's), not {len(model.towers)}")
     samples, kinds = vision_samples(suites)
     c, frame = model.config, next(iter(suites.values())).image_shape[0]
-    crop = round(frame * math.sqrt(data.CROP_AREA)) if c.center_crop else frame  # the evaluation-time crop
+    box = data.crop_boxes(1, train=False)[0].tolist() if c.center_crop else (0.0, 0.0, 1.0, 1.0)  # the evaluation-time crop
     # Slots: the gripper and each kind these suites' scenes hold. Slots that are never present would only dilute
     # the presence loss (BCE is a mean over slots): of all 31 slots, toy_goal's 6 would carry a fifth of it.
     slots = [0] + [1 + k for k in sorted(kinds)]
@@ -441,7 +517,7 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
         targets = []
         for _, _, world, state in picks:
             world.set_state(state)
-            present, xy, look = toy_world.patch_targets(world, frame, crop, grid)
+            present, xy, look = toy_world.patch_targets(world, frame, grid, box)
             targets.append((present[:, slots], xy[:, slots], look))
         present, xy, look = (torch.as_tensor(np.stack(t)).to(device) for t in zip(*targets))  # (B, P, K) (B, P, K, 2) (B, P)
         out = head(model.patch_features(model.preprocess(images)))  # (B, P, 3K + 3)
@@ -633,6 +709,7 @@ def save_checkpoint(model, cfg, run: dict, step, optimizer, target_bank, context
 
 
 def load_train_state(out: Path) -> dict:
+    loading.recover_directory(out / "checkpoint")  # a save that a crash interrupted between its renames
     path = out / "checkpoint" / "train_state.pt"
     if not path.exists():
         raise TrainError(f"--resume {out}: no {path} (a run saves it with --save-every N and at its end)")
@@ -641,15 +718,91 @@ def load_train_state(out: Path) -> dict:
 
 def load_weights(model: mv.MetaVLA, ckpt: Path):
     """Resume: the rebuilt model (same recipe, same LoRA adapters) takes the saved tensors, strictly."""
-    files = loading.checkpoint_files(ckpt)
     state = {}
-    for file in files:
-        header, start = loading.read_header(file)
-        with open(file, "rb") as f:
-            state.update({k: loading.read_tensor(f, info, start) for k, info in header.items()})
+    for file in loading.checkpoint_files(ckpt):
+        state.update(loading.load_tensors(file))  # every tensor, each checked to be finite
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise TrainError(f"--resume {ckpt}: weights do not match the run's model (missing {missing[:3]}, unexpected {unexpected[:3]})")
+
+
+def check_weights(model: nn.Module, step: int) -> None:
+    """Before each save, on every rank (DDP keeps their weights equal, so they agree without a word): weights
+    that a finite loss still left NaN or infinite (an update too large) are never written."""
+    for name, t in model.state_dict().items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise TrainError(f"step {step}: the weights hold NaN or infinite values ({name}); training ends without "
+                             "saving (a lower --lr may help)")
+
+
+def losses_finite(loss: float, world: int, device) -> bool:
+    """Whether every rank's loss of this step is finite. The ranks agree before the backward pass, so all end at
+    the same step: a rank that ended alone would leave the others waiting in the gradients' all-reduce."""
+    finite = math.isfinite(loss)
+    if world == 1:
+        return finite
+    flag = torch.tensor([float(finite)], device=device)
+    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MIN)
+    return bool(flag.item())
+
+
+# What a run writes into --out; --overwrite removes these, and nothing else the directory may hold.
+RUN_FILES = ("checkpoint", "metrics.jsonl", "train_config.json", "curves.png", "eval_results.jsonl")
+
+
+def check_out(out: Path, overwrite: bool) -> None:
+    """A new run's --out: new or empty, unless --overwrite. A second run must not replace a finished run's
+    checkpoint without a word (the `--tiny` default, runs/tiny, is the same directory every time)."""
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"--out {out}: is a file, expected a directory")
+    held = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    if held and not overwrite:
+        shown = ", ".join(held[:3]) + (", ..." if len(held) > 3 else "")
+        raise TrainError(f"--out {out}: not empty (holds {shown}); pass --resume {out} to continue its run, "
+                         "--overwrite to replace it, or another --out")
+
+
+def remove_run(out: Path) -> None:
+    """--overwrite: the old run's files go (RUN_FILES, and what a killed save or resume left beside them)."""
+    for path in [*(out / name for name in RUN_FILES), *out.glob(".checkpoint.*"), *out.glob(".metrics.jsonl.*")]:
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+
+
+def truncate_metrics(path: Path, step: int) -> None:
+    """Resume: metrics.jsonl keeps the rows of the steps the checkpoint holds. A run that crashed logged steps
+    after its last save, which the resumed run trains and logs again; a crash while writing can also leave its
+    last row cut short. Rewritten beside and renamed, so a crash here leaves the old file."""
+    if not path.exists():
+        return
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    kept = []
+    for i, line in enumerate(lines):
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                break  # the row being written when the run was killed
+            raise TrainError(f"{path}: line {i + 1} is not JSON (expected one metrics row per line)") from None
+        if row["step"] <= step:
+            kept.append(line)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(line + "\n" for line in kept))
+    os.replace(tmp, path)
+
+
+def pick_device(flag: str, world: int, local: int) -> torch.device:
+    """--device, checked before anything loads (metavla.torch_device). Under torchrun with CUDA, each process
+    takes the GPU of its LOCAL_RANK."""
+    try:
+        device = mv.torch_device(flag)
+        if device.type == "cuda" and world > 1:
+            device = mv.torch_device(f"cuda:{local}")
+    except ValueError as e:
+        raise TrainError(f"--device {e}") from None
+    return device
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -686,46 +839,78 @@ def plot_curves(metrics_path: Path, png: Path):
 
 
 def train(argv=None) -> dict:
-    args, cfg, overrides = parse_args(argv)
-    tiny, resume = args.tiny, None
-    if args.resume:
-        resume = load_train_state(Path(args.resume))
-        stored = TrainConfig(**resume["train_config"])
-        for f in fields(TrainConfig):
-            given = getattr(args, f.name)
-            if f.name not in RESUMABLE and given is not None and given != getattr(stored, f.name):
-                raise TrainError(f"--resume {args.resume}: the checkpoint was trained with --{f.name.replace('_', '-')} "
-                                 f"{getattr(stored, f.name)!r}, not {given!r}; start a new --out instead")
-        changes = {n: getattr(args, n) for n in RESUMABLE if getattr(args, n) is not None}
-        cfg = dataclasses.replace(stored, **{**changes, "out": args.resume})
-        tiny, overrides = resume["tiny"], resume["model_overrides"]
+    rank, world, local = (int(os.environ.get(k, d)) for k, d in (("RANK", 0), ("WORLD_SIZE", 1), ("LOCAL_RANK", 0)))
+    # Input first: every rank checks the flags and the data on its own before the process group exists, so that
+    # bad input ends each process in one line (a rank that failed after it would leave the others to fail in the
+    # connection errors of their next collective call). The model is built after the barrier, on every rank
+    # alike: a bad --init fails all of them there, before their first collective call.
+    with input_checks():
+        args, cfg, overrides = parse_args(argv)
+        tiny, resume = args.tiny, None
+        if args.resume:
+            if args.overwrite:
+                raise TrainError(f"--resume {args.resume} and --overwrite: give one (--resume continues the run, "
+                                 "--overwrite replaces it)")
+            if args.out is not None and Path(args.out) != Path(args.resume):
+                raise TrainError(f"--resume {args.resume} and --out {args.out}: a resumed run writes to its own "
+                                 "directory; drop --out")
+            resume = load_train_state(Path(args.resume))
+            stored = TrainConfig(**resume["train_config"])
+            for f in fields(TrainConfig):
+                given = getattr(args, f.name)
+                if f.name not in RESUMABLE and given is not None and given != getattr(stored, f.name):
+                    raise TrainError(f"--resume {args.resume}: the checkpoint was trained with --{f.name.replace('_', '-')} "
+                                     f"{getattr(stored, f.name)!r}, not {given!r}; start a new --out instead")
+            changes = {n: getattr(args, n) for n in RESUMABLE if getattr(args, n) is not None}
+            cfg = dataclasses.replace(stored, **{**changes, "out": args.resume})
+            tiny, overrides = resume["tiny"], resume["model_overrides"]
+            if cfg.max_steps < resume["step"]:
+                raise TrainError(f"--max-steps {cfg.max_steps}: the run in {args.resume} has trained {resume['step']} "
+                                 "steps already; pass as many or more")
+        else:
+            check_out(Path(cfg.out), args.overwrite)
+        if args.threads < 0:
+            raise TrainError(f"--threads must be 0 (torch's choice) or more, got {args.threads}")
+        device = pick_device(args.device, world, local)
+        if cfg.init and not cfg.init.startswith(loading.HUB_PREFIX):
+            loading.resolve_path(cfg.init)  # a missing --init now, not after the data has loaded
     run = {"tiny": tiny, "model_overrides": overrides}
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    rank, world, local = (int(os.environ.get(k, d)) for k, d in (("RANK", 0), ("WORLD_SIZE", 1), ("LOCAL_RANK", 0)))
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and world > 1:
-        device = torch.device("cuda", local)
         torch.cuda.set_device(device)
-    if world > 1:
-        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     torch.manual_seed(cfg.seed + rank)
     random.seed(cfg.seed + rank)
     np.random.seed(cfg.seed + rank)
 
-    if world > 1 and rank != 0:
-        torch.distributed.barrier()  # rank 0 first: it makes the toy demos if they are missing
-    suites, aux = load_suites(cfg, tiny)
-    if world > 1 and rank == 0:
-        torch.distributed.barrier()
-    target_bank, context_bank = make_banks(cfg, suites, aux, rank, world)
-    tokenizer = None
-    if tiny and not cfg.init:  # a resumed run reads the text as its checkpoint does
-        stored = Path(args.resume or "") / "checkpoint" / "tokenizer.model"
-        tokenizer = mv.SentencePieceTokenizer(stored) if resume else text_tokenizer(suites, aux)
-    model = build_model(cfg, tiny, overrides, device, tokenizer)  # same seed, so every rank starts from the same weights
-    model.dataset_statistics = statistics(suites, aux)
+    # The one wait: the toy demos, when missing, are made by rank 0 alone; the other ranks read them after the
+    # barrier below. The VERSION file is written last, so its presence says the folder is complete.
+    waits = world > 1 and rank != 0 and tiny and not cfg.data and not (TOY_DATA_DIR / "VERSION").exists()
+    if not waits:
+        with input_checks():
+            suites, aux = load_suites(cfg, tiny)
+    if world > 1:
+        # From here on a rank that fails leaves without taking the group down: its one line is printed at once,
+        # before torchrun, seeing a process exit, ends the others.
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        torch.distributed.barrier()  # rank 0 has made the toy demos, if they were missing
+    with input_checks():
+        if waits:
+            suites, aux = load_suites(cfg, tiny)
+        target_bank, context_bank = make_banks(cfg, suites, aux, rank, world)
+        tokenizer = None
+        if tiny and not cfg.init:  # a resumed run reads the text as its checkpoint does
+            stored = Path(args.resume or "") / "checkpoint" / "tokenizer.model"
+            tokenizer = mv.SentencePieceTokenizer(stored) if resume else text_tokenizer(suites, aux)
+        model = build_model(cfg, tiny, overrides, device, tokenizer)  # same seed, so every rank starts from the same weights
+        model.dataset_statistics = statistics(suites, aux)
+        # The toy-only parts, each refused by its flag in the order they run, before any of them trains.
+        if cfg.vision_steps and not resume:
+            require_toy(target_suites(cfg, suites), "--vision-steps")
+        if cfg.ground_steps and not resume:
+            require_toy(target_suites(cfg, suites), "--ground-steps")
+        plans = plan_labels(cfg, suites, aux, model)
     stages = {}  # stages 0 and 1: their figures join the summary
     if cfg.vision_steps and not resume:  # a resumed run reads the pre-trained tower from its checkpoint
         stages = pretrain_vision(model, target_suites(cfg, suites), cfg, show=rank == 0)
@@ -741,7 +926,6 @@ def train(argv=None) -> dict:
         if rank == 0:
             print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder answers "
                   f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
-    plans = plan_labels(cfg, suites, aux, model)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = adamw(trainable, cfg)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
@@ -764,7 +948,11 @@ def train(argv=None) -> dict:
     out = Path(cfg.out)
     is_main = rank == 0
     if is_main:
+        if args.overwrite:  # the checks have passed: only now does the old run go
+            remove_run(out)
         out.mkdir(parents=True, exist_ok=True)
+        if resume:
+            truncate_metrics(out / "metrics.jsonl", start)
         (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
         n_trainable = sum(p.numel() for p in trainable)
         print(f"recipe {cfg.recipe} | aux {cfg.aux} | targets {', '.join(target_suites(cfg, suites))} | "
@@ -787,10 +975,14 @@ def train(argv=None) -> dict:
         ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask, plans=plan)
         with autocast:
             result = net(px, ids, mask, labels, all_logits=False)  # the LM head at labelled positions only
+        loss = result.loss.item()
+        if not losses_finite(loss, world, device):  # before the update: the weights stay those of the last step
+            whose = f"the loss is {loss}" if not math.isfinite(loss) else "another rank's loss is not finite"
+            raise TrainError(f"step {step + 1}: {whose}; training ends without saving (a lower --lr may help)")
         result.loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
-        row = {"loss": result.loss.item(), "imitation_loss": result.ce.item(),
+        row = {"loss": loss, "imitation_loss": result.ce.item(),
                "action_accuracy": result.action_accuracy.item(), "l1_loss": result.l1_loss.item(), "lr": lr}
         if result.kl is not None:
             row["kl"] = result.kl.item()
@@ -803,11 +995,14 @@ def train(argv=None) -> dict:
             metrics_file.flush()
             bar.set_postfix(loss=f"{mean['loss']:.3f}", acc=f"{mean['action_accuracy']:.3f}", l1=f"{mean['l1_loss']:.3f}")
             window = []
-        if cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.max_steps and is_main:
-            save_checkpoint(model, cfg, {**run, "last_draw": last_draw, "training_context": model.context},
-                            step + 1, optimizer, target_bank, context_bank, generator)
+        if cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.max_steps:
+            check_weights(model, step + 1)
+            if is_main:
+                save_checkpoint(model, cfg, {**run, "last_draw": last_draw, "training_context": model.context},
+                                step + 1, optimizer, target_bank, context_bank, generator)
     bar.close()
     seconds = time.time() - t0
+    check_weights(model, cfg.max_steps)
     training_context = model.context
     if context_bank is not None and last_draw is not None:
         # The memory a policy acts with: the last draw, re-encoded by the final weights (DESIGN.md, MAR).
@@ -838,8 +1033,6 @@ def train(argv=None) -> dict:
 def closed_loop(ckpt: Path, suites: list, cfg: TrainConfig, device, out: Path) -> dict:
     """After training: success rates on the target suites through evaluate.py's rollout loop (toy suites
     only: LIBERO evaluation is its own, much longer, command)."""
-    import evaluate
-
     toy = [s for s in suites if s.startswith("toy_")]
     if not toy:
         return {}
@@ -861,8 +1054,12 @@ def closed_loop(ckpt: Path, suites: list, cfg: TrainConfig, device, out: Path) -
 def main(argv=None) -> int:
     try:
         summary = train(argv)
-    except (TrainError, data.DataError, loading.CheckpointError) as e:
-        print(f"train.py: error: {e}", file=sys.stderr)
+    except ERRORS as e:
+        world = int(os.environ.get("WORLD_SIZE", 1))  # under torchrun, each rank's line says which rank it is
+        where = f"rank {os.environ.get('RANK', 0)}: " if world > 1 else ""
+        # One write for the whole line: under torchrun the ranks share stderr, and a print's text and its newline
+        # are two writes, between which another rank's line can land.
+        sys.stderr.write(f"train.py: error: {where}{e}\n")
         return 2
     if "--json" in (argv if argv is not None else sys.argv[1:]):
         print(json.dumps(summary))

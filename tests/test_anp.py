@@ -160,7 +160,7 @@ def test_bad_input_is_rejected_with_a_message():
 
 @pytest.fixture
 def one_thread():
-    # Small matmuls on a shared 2-core machine: two OpenMP threads ran this test six times slower.
+    # Small matmuls: OpenMP threads spend more on keeping in step than they save, and more so on shared cores.
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

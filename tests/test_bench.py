@@ -1,13 +1,13 @@
 """Tests for bench.py: the JSON it prints, the timing helper's direction, the target check, bad flags.
 
-Speed targets are *not* asserted here (they depend on the machine); the structure of what bench.py
-reports is. The cheap sections run once in a subprocess with --quick (about 15 s on 2 CPU cores).
+Speed is *not* asserted here (it depends on the hardware and on what else runs): the structure of what
+bench.py reports is, and the ratio arithmetic on a made-up clock. The cheap sections run once in a
+subprocess with --quick.
 """
 import json
 import math
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -59,13 +59,18 @@ def test_quick_json_structure(quick_run):
 
 
 def test_paired_ratio_is_baseline_over_ours():
-    fast = lambda: time.sleep(0.002)  # noqa: E731
-    slow = lambda: time.sleep(0.006)  # noqa: E731
-    ours, baseline, ratios = bench.paired(fast, slow, rounds=3, warmup=0)
-    assert ours < baseline and len(ratios) == 3
-    r = bench.row("x", ours, baseline, "s", ratios, "b / o", "cpu")
-    assert 1.5 < r["ratio"] < 6  # ~3: the baseline takes three times as long
-    assert r["ratio_iqr"][0] <= r["ratio"] <= r["ratio_iqr"][1]
+    """bench.paired on a clock that each call moves on by a fixed amount (ours 2 s, the baseline 6 s): the
+    direction and the arithmetic of the ratio, without timing anything real."""
+    now = [0.0]
+
+    def advance(seconds):
+        def call():
+            now[0] += seconds
+        return call
+    ours, baseline, ratios = bench.paired(advance(2.0), advance(6.0), rounds=3, warmup=1, clock=lambda: now[0])
+    assert (ours, baseline, ratios) == (2.0, 6.0, [3.0, 3.0, 3.0])
+    r = bench.row("x", ours, baseline, "s", [2.0, 3.0, 4.0], "b / o", "cpu")
+    assert r["ratio"] == 3.0 and r["ratio_iqr"] == [2.5, 3.5]
 
 
 def test_row_judges_targets_both_ways():

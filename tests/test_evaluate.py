@@ -246,6 +246,9 @@ def test_spawned_workers(tmp_path, capsys):
     (["--policy", "expert", "--suite", "toy_spatial", "--tasks", "0,99"], "--tasks: toy_spatial has tasks 0..9"),
     (["--policy", "expert", "--suite", "toy_spatial", "--trials", "51"], "--trials"),
     (["--policy", "expert", "--suite", "libero_spatial"], "only in the toy world"),
+    (["--policy", "expert", "--suite", "toy_spatial", "--device", "gpu0"], "--device gpu0: expected cpu, cuda or cuda:N"),
+    (["--checkpoint", "runs/tny", "--suite", "toy_spatial"], "runs/tny: no such directory"),
+    (["--checkpoint", "a/b", "--suite", "toy_spatial"], "a/b: no such directory"),  # not a download
 ])
 def test_bad_input_is_one_line(argv, message, tmp_path, capsys):
     rc, out, err, _ = run_cli(argv + ["--results", tmp_path / "r.jsonl"], capsys)
@@ -294,6 +297,30 @@ def test_resume_refuses_the_results_of_other_weights_at_the_same_path(tmp_path, 
     rc, _, err, _ = run_cli(argv, capsys)
     assert rc == 2 and "recorded with weights=" in err and err.count("\n") == 1
     assert results.read_text() == recorded
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the refusal where torch finds no CUDA")
+def test_cuda_without_cuda_is_one_line(tmp_path, capsys):
+    rc, _, err, _ = run_cli(["--policy", "expert", "--suite", "toy_spatial", "--device", "cuda",
+                             "--results", tmp_path / "r.jsonl"], capsys)
+    assert rc == 2 and "--device cuda: torch finds no CUDA device" in err and err.count("\n") == 1
+
+
+def test_non_finite_weights_are_refused_in_one_line(tmp_path, capsys):
+    """A checkpoint with a NaN weight would act and score a quiet 0 %: it is refused, naming the key."""
+    import torch
+    from metavla import MetaVLA, MetaVLAConfig
+
+    model = MetaVLA(MetaVLAConfig.tiny())
+    model.dataset_statistics = {"toy_spatial": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]},
+                                                "num_transitions": 1, "num_trajectories": 1}}
+    with torch.no_grad():
+        model.llm.layers[0].mlp.up_proj.weight[0, 0] = float("nan")
+    model.save_pretrained(tmp_path / "ckpt")
+    rc, _, err, _ = run_cli(["--checkpoint", tmp_path / "ckpt", "--suite", "toy_spatial", "--tasks", 0, "--trials", 1,
+                             "--results", tmp_path / "r.jsonl"], capsys)
+    assert rc == 2 and "llm.layers.0.mlp.up_proj.weight" in err and "NaN" in err and err.count("\n") == 1
+    assert not (tmp_path / "r.jsonl").exists() or not (tmp_path / "r.jsonl").read_text()
 
 
 def test_broken_checkpoint_is_one_line(tmp_path, capsys):

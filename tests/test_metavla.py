@@ -1,11 +1,15 @@
 """metavla.py against the reference implementations (transformers' Llama, timm's ViTs, OpenVLA's
 tokenizer arithmetic) on tiny random weights, plus the invariances and checkpoint round trips."""
 import json
+import os
 import re
+import shutil
 
 import numpy as np
 import pytest
+import timm
 import torch
+import transformers
 
 import loading
 import metavla as mv
@@ -17,7 +21,6 @@ import metavla as mv
 
 @pytest.fixture(scope="module")
 def hf_llama_dir(tmp_path_factory):
-    transformers = pytest.importorskip("transformers")
     torch.manual_seed(0)
     config = transformers.LlamaConfig(vocab_size=160, hidden_size=64, intermediate_size=96, num_hidden_layers=3,
                                       num_attention_heads=4, num_key_value_heads=2, rms_norm_eps=1e-5,
@@ -96,7 +99,6 @@ def test_llama_loader_names_bad_keys(hf_llama_dir, tmp_path):
 
 
 def _timm_pair(kind):
-    pytest.importorskip("timm")
     from timm.models.vision_transformer import VisionTransformer
 
     torch.manual_seed(1)
@@ -329,13 +331,20 @@ def test_mar_hook_is_zero_at_initialisation(tiny):
 
 
 def test_batched_predict_action_equals_single_calls(tiny):
+    """Three observations in one batch (padded prompts of three lengths) decode the actions they decode alone.
+    The random model's argmax lands on text ids, which decode to the extreme bins, for every input alike: with
+    the ordinal action rows it picks action bins, which differ from observation to observation."""
+    tiny.ordinal_action_rows()
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
     instructions = ["put the red bowl on the plate", "stack the boxes", "push the blue plate to the left edge"]
     batched = tiny.predict_action(images, instructions)
     single = np.stack([tiny.predict_action(images[i], instructions[i]) for i in range(3)])
-    assert batched.shape == (3, 7)
-    np.testing.assert_allclose(batched, single, atol=1e-6)
+    assert batched.shape == single.shape == (3, 7)
+    assert len({tuple(row) for row in single}) == 3, single  # the rows differ: a mix-up between them would show
+    assert np.all(np.abs(single) < 0.99), single  # none at the bins' extremes (+-0.996), where text ids decode
+    for d in range(7):
+        np.testing.assert_allclose(batched[:, d], single[:, d], atol=1e-6, err_msg=f"action dimension {d}")
 
 
 def test_predict_action_rejects_bad_images(tiny):
@@ -390,12 +399,23 @@ def test_save_load_round_trip_is_bitwise(tiny, tmp_path):
 
 
 def test_mar_checkpoint_keeps_its_context_memory(tmp_path):
+    """The context memory travels with the checkpoint: the loaded model's MAR gives the same output for the same
+    queries, and an other memory would give another one (so the comparison can tell)."""
     torch.manual_seed(0)
     model = mv.MetaVLA(mv.MetaVLAConfig.tiny(mar=True)).eval()
     model.set_context(torch.randn(12, 128), torch.randn(12, 14), torch.arange(14)[None].expand(12, 14) < 7)
     model.save_pretrained(tmp_path / "ckpt")
-    loaded = mv.MetaVLA.from_pretrained(tmp_path / "ckpt")
-    assert all(torch.equal(x, y) for x, y in zip(model.context, loaded.context))
+    loaded = mv.MetaVLA.from_pretrained(tmp_path / "ckpt").eval()
+    assert len(loaded.context) == len(model.context) == 3
+    for name, saved, read in zip(("x_C", "y_C", "y_mask"), model.context, loaded.context):
+        assert saved.shape == read.shape and torch.equal(saved, read), name
+    x_T = torch.randn(5, 128)
+    with torch.no_grad():
+        want, got = model.mar_vector(x_T)[0], loaded.mar_vector(x_T)[0]
+        loaded.set_context(torch.randn(12, 128), *model.context[1:])
+        other = loaded.mar_vector(x_T)[0]
+    assert want.shape == (5, model.mar.out_dim) and torch.equal(got, want)
+    assert not torch.allclose(other, want)
 
 
 def test_truncated_and_mismatched_checkpoints_name_the_problem(tiny, tmp_path):
@@ -411,5 +431,92 @@ def test_truncated_and_mismatched_checkpoints_name_the_problem(tiny, tmp_path):
     (tmp_path / "ok" / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(loading.CheckpointError, match=r"unexpected key 'llm\.layers\.2\."):
         mv.MetaVLA.from_pretrained(tmp_path / "ok")
-    with pytest.raises(loading.CheckpointError, match="no such checkpoint directory"):
+    with pytest.raises(loading.CheckpointError, match="nowhere: no such directory$"):
         mv.MetaVLA.from_pretrained(tmp_path / "nowhere")
+
+
+def test_non_finite_weights_are_refused_by_file_and_key(tiny, tmp_path):
+    """A NaN weight would still act (and evaluate to a quiet 0 %): loading names the file and the key. So does
+    an infinity in the context memory, which does not pass through load_into."""
+    with torch.no_grad():
+        tiny.llm.norm.weight[3] = float("nan")
+    tiny.save_pretrained(tmp_path / "nan")
+    with pytest.raises(loading.CheckpointError, match=r"nan/model\.safetensors: key 'llm\.norm\.weight' holds NaN or infinite"):
+        mv.MetaVLA.from_pretrained(tmp_path / "nan")
+    torch.manual_seed(0)
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(mar=True))
+    x_C = torch.randn(4, 128)
+    x_C[2, 5] = float("inf")
+    model.set_context(x_C, torch.zeros(4, 14), torch.ones(4, 14, dtype=torch.bool))
+    model.save_pretrained(tmp_path / "inf")
+    with pytest.raises(loading.CheckpointError, match=r"context_memory\.safetensors: key 'x_C' holds NaN or infinite"):
+        mv.MetaVLA.from_pretrained(tmp_path / "inf")
+
+
+# A save, killed at each of its points (atomic_directory's steps 1-5): `write` raising, a rename raising, the
+# removal of the old copy raising. A killed process cleans nothing up, so shutil.rmtree does nothing meanwhile.
+KILL_POINTS = {  # point -> the checkpoint a reader finds afterwards (A: the one before, B: the one being saved)
+    "write": "A", "rename to .checkpoint.new": "A", "rename to .checkpoint.old": "A", "rename to checkpoint": "B",
+    "remove .checkpoint.old": "B"}
+
+
+class Killed(BaseException):
+    """The process dies here."""
+
+
+def write_version(text):
+    def write(tmp):
+        (tmp / "version.txt").write_text(text)
+        if text == "B (killed while writing)":
+            raise Killed
+    return write
+
+
+def save_killed_at(path, point, monkeypatch, save=None):
+    """Run `save` (default: a save of version B) with the process killed at `point`."""
+    rename = os.rename
+
+    def killing_rename(src, dst):
+        if point == f"rename to {os.path.basename(dst)}":
+            raise Killed
+        rename(src, dst)
+
+    def killing_rmtree(target, ignore_errors=False):
+        if point == "remove .checkpoint.old" and os.path.basename(target) == ".checkpoint.old" and os.path.exists(target):
+            raise Killed
+    with monkeypatch.context() as m:
+        m.setattr(os, "rename", killing_rename)
+        m.setattr(shutil, "rmtree", killing_rmtree)
+        with pytest.raises(Killed):
+            if save is not None:
+                save()
+            else:
+                loading.atomic_directory(path, write_version("B (killed while writing)" if point == "write" else "B"))
+
+
+@pytest.mark.parametrize("point", list(KILL_POINTS))
+def test_a_save_killed_at_any_point_leaves_a_checkpoint(tmp_path, monkeypatch, point):
+    """Wherever the save is killed, a reader finds a complete checkpoint (the old one, or the new one once it is
+    complete), and the next save replaces it and leaves nothing beside it (no .tmp-*, .new or .old)."""
+    path = tmp_path / "checkpoint"
+    loading.atomic_directory(path, write_version("A"))
+    save_killed_at(path, point, monkeypatch)
+    assert (loading.resolve_path(path) / "version.txt").read_text().startswith(KILL_POINTS[point])
+    loading.atomic_directory(path, write_version("C"))
+    assert (path / "version.txt").read_text() == "C"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint"]
+
+
+def test_a_model_killed_between_the_renames_still_loads(tiny, tmp_path, monkeypatch):
+    """The crash that left no checkpoint/ at all (between steps 3 and 4): from_pretrained finds the new copy;
+    had only the previous good copy (.old) been left, it finds that."""
+    path = tmp_path / "checkpoint"
+    tiny.save_pretrained(path)
+    first = tiny.llm.norm.weight.detach().clone()
+    with torch.no_grad():
+        tiny.llm.norm.weight.fill_(2.0)
+    save_killed_at(path, "rename to checkpoint", monkeypatch, lambda: tiny.save_pretrained(path))
+    assert not path.exists()
+    assert torch.equal(mv.MetaVLA.from_pretrained(path).llm.norm.weight, tiny.llm.norm.weight)
+    shutil.rmtree(path)  # now .checkpoint.old alone remains
+    assert torch.equal(mv.MetaVLA.from_pretrained(path).llm.norm.weight, first)

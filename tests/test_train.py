@@ -1,8 +1,11 @@
-"""train.py: every recipe runs, resume is exact, LoRA touches only what it should, two Gloo processes
-train together, and bad input fails in one line."""
+"""train.py: every recipe runs, resume is exact (also after a save killed half way), LoRA touches only what it
+should, two Gloo processes train together and end with equal weights, a non-finite loss or weight ends the
+run without a save, and bad input fails in one line (in each process). More bad input: tests/test_inputs.py."""
 import dataclasses
 import json
 import os
+import re
+import shutil
 import socket
 import subprocess
 import sys
@@ -15,6 +18,7 @@ import torch
 import data
 import loading
 import metavla as mv
+import openvla_fixture
 import toy_world
 import train
 
@@ -46,6 +50,29 @@ def weights(ckpt: Path) -> dict:
     return state
 
 
+def assert_same(a, b, where="train_state"):
+    """Nested dicts, lists and tuples of tensors, arrays and plain values, equal bit for bit."""
+    assert type(a) is type(b), where
+    if isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        assert np.array_equal(a, b), where
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            assert_same(a[k], b[k], f"{where}[{k!r}]")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+def metric_steps(out: Path) -> list:
+    return [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
 @pytest.mark.parametrize("recipe,aux", [("sft", "none"), ("sft", "1single+1bimanual"), ("metavla", "none"),
                                         ("metavla", "5single+1bimanual"), ("metavla-stochastic", "3single")])
 def test_each_recipe_trains_and_acts(toy, tmp_path, recipe, aux):
@@ -74,15 +101,66 @@ def test_each_ablation_targets_one_suite(toy, tmp_path):
     assert set(bank.next_batch().datasets) == {"toy_goal"}
 
 
+def assert_same_run(straight: Path, split: Path):
+    """Two checkpoints of the same run: the weights, the context memory, and in train_state.pt the optimiser's
+    moments, both banks' positions, the RNG states and the context draw, all bit for bit."""
+    a, b = weights(straight), weights(split)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    memory = [loading.load_tensors(c / "context_memory.safetensors") for c in (straight, split)]
+    assert_same(*memory, "context_memory")
+    states = [torch.load(c / "train_state.pt", weights_only=False) for c in (straight, split)]
+    for state in states:
+        state["train_config"].pop("out")  # the one difference: each run's own directory
+    assert states[0]["optimizer"]["state"] and states[0]["context_bank"] is not None
+    assert_same(*states)
+
+
 def test_resume_ends_with_the_weights_of_an_uninterrupted_run(toy, tmp_path):
     flags = ["--recipe", "metavla", "--K", "3", "--seed", "3"]
     straight = run(toy, tmp_path / "straight", *flags, "--max-steps", "8")
     run(toy, tmp_path / "split", *flags, "--max-steps", "4")
     assert train.main(["--resume", str(tmp_path / "split"), "--max-steps", "8"]) == 0
-    a, b = weights(straight), weights(tmp_path / "split" / "checkpoint")
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    steps = [json.loads(line)["step"] for line in (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()]
-    assert steps == list(range(1, 9))
+    assert_same_run(straight, tmp_path / "split" / "checkpoint")
+    assert metric_steps(tmp_path / "split") == list(range(1, 9))
+
+
+class Killed(BaseException):
+    """The process dies here."""
+
+
+@pytest.mark.parametrize("point,restored", [(".checkpoint.new", 2), ("checkpoint", 4)])
+def test_a_run_killed_in_its_save_resumes_exactly(toy, tmp_path, monkeypatch, point, restored):
+    """--save-every 2, killed while saving step 4 (a killed process cleans nothing up): before its new copy was
+    complete (the rename to .checkpoint.new), or between the renames, where no checkpoint/ is left. The resume
+    starts from step 2 or 4, drops the metrics rows logged past it, and ends as an uninterrupted run does."""
+    flags = ["--recipe", "metavla", "--K", "3", "--seed", "3", "--max-steps", "6", "--save-every", "2"]
+    straight = run(toy, tmp_path / "straight", *flags)
+    save, rename = train.save_checkpoint, os.rename
+
+    def killing_rename(src, dst):
+        if os.path.basename(dst) == point:
+            raise Killed
+        rename(src, dst)
+
+    def save_killed_at_step_4(model, cfg, run_state, step, *args, **kwargs):
+        if step != 4:
+            return save(model, cfg, run_state, step, *args, **kwargs)
+        with monkeypatch.context() as m:
+            m.setattr(os, "rename", killing_rename)
+            m.setattr(shutil, "rmtree", lambda path, ignore_errors=False: None)
+            save(model, cfg, run_state, step, *args, **kwargs)
+
+    split = tmp_path / "split"
+    with monkeypatch.context() as m:
+        m.setattr(train, "save_checkpoint", save_killed_at_step_4)
+        with pytest.raises(Killed):
+            run(toy, split, *flags)
+    assert metric_steps(split) == [1, 2, 3, 4] and (split / "checkpoint").exists() == (point != "checkpoint")
+    assert torch.load(loading.resolve_path(split / "checkpoint") / "train_state.pt", weights_only=False)["step"] == restored
+    assert train.main(["--resume", str(split), "--max-steps", "6"]) == 0
+    assert_same_run(straight, split / "checkpoint")
+    assert metric_steps(split) == list(range(1, 7))  # each step logged once
+    assert sorted(p.name for p in split.iterdir() if p.name.startswith(".")) == []  # nothing left beside it
 
 
 def test_lora_trains_only_adapters_and_mar(toy, tmp_path):
@@ -104,19 +182,140 @@ def test_lora_trains_only_adapters_and_mar(toy, tmp_path):
     assert not any("lora" in k for k in weights(merged))
 
 
-def test_two_gloo_processes_train_together(toy, tmp_path):
+def test_a_non_finite_loss_ends_the_run_at_its_step_without_a_save(toy, tmp_path, monkeypatch, capsys):
+    """The third step's loss comes out NaN (infinite, the second time): the run ends there in one line that
+    names the step, saves no checkpoint, and its metrics end at the step before."""
+    forward, calls = mv.MetaVLA.forward, []
+
+    def forward_going_bad(self, *args, **kwargs):
+        out = forward(self, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == 3:
+            out.loss = out.loss * bad
+        return out
+    monkeypatch.setattr(mv.MetaVLA, "forward", forward_going_bad)
+    for bad, shown in ((float("nan"), "nan"), (float("inf"), "inf")):
+        calls.clear()
+        out = tmp_path / shown
+        assert train.main(FAST + ["--data", str(toy), "--out", str(out), "--max-steps", "5"]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert lines[-1] == (f"train.py: error: step 3: the loss is {shown}; training ends without saving "
+                             "(a lower --lr may help)")
+        assert not (out / "checkpoint").exists() and metric_steps(out) == [1, 2]
+
+
+def test_non_finite_weights_are_never_saved(toy, tmp_path, monkeypatch, capsys):
+    """A finite loss whose update leaves a weight infinite (at the last step, so no later loss shows it): the
+    run ends before its final save, naming the step and the tensor."""
+    adamw = train.adamw
+
+    def adamw_going_bad(params, cfg):
+        optimizer = adamw(params, cfg)
+        optimizer.register_step_post_hook(lambda opt, args, kwargs: params[-1].data.view(-1)[0].fill_(float("inf"))
+                                          if opt.state[params[0]]["step"] == 2 else None)
+        return optimizer
+    monkeypatch.setattr(train, "adamw", adamw_going_bad)
+    out = tmp_path / "run"
+    assert train.main(FAST + ["--data", str(toy), "--out", str(out), "--max-steps", "2"]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("train.py: error: step 2: the weights hold NaN or infinite values (") and "without saving" in line
+    assert not (out / "checkpoint").exists()
+
+
+# Each torchrun process runs train.main through this script, which keeps the model train.build_model returns and,
+# once main is done, writes that rank's final weights to SIDE/rank<R>.pt; with NAN_AT=R:S, rank R's S-th forward
+# pass returns a NaN loss.
+DDP_SCRIPT = """
+import os, sys
+sys.path.insert(0, {root!r})
+import torch
+import metavla as mv
+import train
+
+rank = os.environ["RANK"]
+built, build = [], train.build_model
+train.build_model = lambda *args, **kwargs: built.append(build(*args, **kwargs)) or built[-1]
+nan_rank, _, nan_call = os.environ.get("NAN_AT", "").partition(":")
+if rank == nan_rank:
+    forward, calls = mv.MetaVLA.forward, []
+
+    def nan_forward(self, *args, **kwargs):
+        out = forward(self, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == int(nan_call):
+            out.loss = out.loss * float("nan")
+        return out
+    mv.MetaVLA.forward = nan_forward
+code = train.main(sys.argv[1:])
+if built:
+    torch.save(built[0].state_dict(), os.path.join({side!r}, f"rank{{rank}}.pt"))
+sys.exit(code)
+"""
+
+
+def torchrun(tmp_path, flags, env=None):
+    """Two Gloo processes of train.main on DDP_SCRIPT; -> the finished process."""
+    side = tmp_path / "side"
+    side.mkdir(exist_ok=True)
+    script = tmp_path / "ddp_train.py"
+    script.write_text(DDP_SCRIPT.format(root=str(ROOT), side=str(side)))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_addr=127.0.0.1",
-           f"--master_port={port}", str(ROOT / "train.py"), *FAST, "--data", str(toy), "--out", str(tmp_path),
-           "--max-steps", "2", "--device", "cpu"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+           f"--master_port={port}", str(script), *flags]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+
+
+def test_two_gloo_processes_train_together(toy, tmp_path):
+    """Each rank draws its own batches, and DDP averages the gradients: both ranks end with the same weights,
+    which rank 0 saves."""
+    out = tmp_path / "run"
+    done = torchrun(tmp_path, [*FAST, "--data", str(toy), "--out", str(out), "--max-steps", "2", "--device", "cpu"])
     assert done.returncode == 0, done.stderr[-2000:]
     assert "device cpu x 2" in done.stderr
-    assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 2  # rank 0 alone writes
-    assert mv.MetaVLA.from_pretrained(tmp_path / "checkpoint").context is not None
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 2  # rank 0 alone writes
+    assert mv.MetaVLA.from_pretrained(out / "checkpoint").context is not None
+    ranks = [torch.load(tmp_path / "side" / f"rank{r}.pt") for r in (0, 1)]
+    saved = weights(out / "checkpoint")
+    assert ranks[0].keys() == ranks[1].keys() == saved.keys()
+    assert all(torch.equal(ranks[0][k], ranks[1][k]) and torch.equal(ranks[0][k], saved[k]) for k in saved)
+    fresh = train.build_model(train.TrainConfig(data=str(toy), plan_tokens=5), True, {}, "cpu",
+                              mv.MetaVLA.from_pretrained(out / "checkpoint").tokenizer).state_dict()
+    assert not torch.equal(fresh["llm.lm_head.weight"], saved["llm.lm_head.weight"])  # it trained
+
+
+def assert_ranks_fail_in_one_line(done, expected: dict):
+    """Each rank's error is its one line of `expected` {rank: line}: no traceback through train.py, no connection
+    error of a rank left waiting. Once one rank exits, torchrun ends the others (SIGTERM, silent), so a rank that
+    had not printed yet prints nothing: at least one line, each an expected one. Rank 0's progress bar returns
+    the cursor without a newline, so another rank's line may start after it on the same line."""
+    assert done.returncode != 0
+    assert f'File "{ROOT / "train.py"}"' not in done.stderr and "Connection closed" not in done.stderr, done.stderr[-3000:]
+    lines = re.findall(r"train\.py: error: [^\r\n]*", done.stderr)
+    want = {f"train.py: error: rank {r}: {line}" for r, line in expected.items()}
+    assert lines and len(lines) == len(set(lines)) and set(lines) <= want, (lines, done.stderr[-3000:])
+
+
+def test_bad_data_under_torchrun_fails_each_rank_in_one_line(tmp_path):
+    """Every rank checks the data before the process group exists: each fails in one line, none in the
+    connection errors of a rank that waited for another."""
+    done = torchrun(tmp_path, ["--tiny", "--data", "/nonexistent/libero", "--out", str(tmp_path / "run"), "--device", "cpu"])
+    line = "--data /nonexistent/libero: no such directory (expected one sub-directory of *_demo.hdf5 files per suite)"
+    assert_ranks_fail_in_one_line(done, {0: line, 1: line})
+
+
+def test_a_nan_loss_on_one_rank_ends_every_rank_at_that_step(toy, tmp_path):
+    """Rank 1's second loss is NaN: the ranks agree on it before the backward pass, so rank 0 ends at the same
+    step rather than wait in the gradients' all-reduce; nothing is saved, and step 1's row is the last."""
+    out = tmp_path / "run"
+    done = torchrun(tmp_path, [*FAST, "--data", str(toy), "--out", str(out), "--max-steps", "3", "--device", "cpu"],
+                    {"NAN_AT": "1:2"})
+    assert_ranks_fail_in_one_line(done, {
+        0: "step 2: another rank's loss is not finite; training ends without saving (a lower --lr may help)",
+        1: "step 2: the loss is nan; training ends without saving (a lower --lr may help)"})
+    assert not (out / "checkpoint").exists() and len((out / "metrics.jsonl").read_text().splitlines()) == 1
 
 
 @pytest.mark.parametrize("flags,message", [
@@ -142,9 +341,9 @@ def test_empty_suite_and_mismatched_resume(toy, tmp_path):
     empty = tmp_path / "empty"
     (empty / "libero_goal").mkdir(parents=True)
     with pytest.raises(train.TrainError, match="no suite directories"):
-        train.train(["--tiny", "--data", str(empty)])
+        train.train(["--tiny", "--data", str(empty), "--out", str(tmp_path / "run")])
     with pytest.raises(train.TrainError, match="no --data directory"):
-        train.train(["--recipe", "sft"])
+        train.train(["--recipe", "sft", "--out", str(tmp_path / "run")])
     run(toy, tmp_path / "a", "--max-steps", "1")
     with pytest.raises(train.TrainError, match="trained with --recipe 'metavla', not 'sft'"):
         train.train(["--resume", str(tmp_path / "a"), "--recipe", "sft"])
@@ -153,15 +352,17 @@ def test_empty_suite_and_mismatched_resume(toy, tmp_path):
 def test_stale_toy_cache_is_refused(tmp_path, monkeypatch):
     """`--tiny` reuses toy_data/ only when its VERSION is this code's: older demos would silently train on
     another expert's actions, and a folder without VERSION may be an interrupted make."""
-    (tmp_path / "toy_spatial").mkdir()
-    monkeypatch.setattr(train, "TOY_DATA_DIR", tmp_path)
+    cache = tmp_path / "toy_data"
+    (cache / "toy_spatial").mkdir(parents=True)
+    monkeypatch.setattr(train, "TOY_DATA_DIR", cache)
+    flags = ["--tiny", "--max-steps", "1", "--out", str(tmp_path / "run")]
     with pytest.raises(train.TrainError, match="no VERSION file"):
-        train.train(["--tiny", "--max-steps", "1"])
-    (tmp_path / "VERSION").write_text("1\n")
+        train.train(flags)
+    (cache / "VERSION").write_text("1\n")
     expected = f"toy-world version 1, this code makes toy-world version {data.TOY_WORLD_VERSION}"
     with pytest.raises(train.TrainError, match=expected):
-        train.train(["--tiny", "--max-steps", "1"])
-    assert (tmp_path / "toy_spatial").is_dir()  # the cache is left for the user to remove
+        train.train(flags)
+    assert (cache / "toy_spatial").is_dir()  # the cache is left for the user to remove
 
 
 def test_a_short_tiny_run_learns(toy, tmp_path):
@@ -380,9 +581,6 @@ def test_real_auxiliary_data_directory_joins_the_context_bank(toy, tmp_path):
 def test_metavla_on_an_openvla_checkpoint_with_lora(toy, tmp_path):
     """`--init <openvla dir> --recipe metavla --lora-rank R`: MAR and W_m added to the pretrained backbone,
     a few CPU steps, then `--merge-lora` writes a plain checkpoint that acts."""
-    pytest.importorskip("timm")
-    import openvla_fixture
-
     init = tmp_path / "openvla"
     openvla_fixture.make_openvla_checkpoint(init)
     flags = ["--init", str(init), "--data", str(toy), "--recipe", "metavla", "--lora-rank", "4", "--batch-size", "2",
@@ -409,7 +607,7 @@ def test_closed_loop_evaluation_after_training(toy, tmp_path, capsys):
     lines = [json.loads(line) for line in results.read_text().splitlines()]
     results.write_text("".join(json.dumps({**r, "success": True}) + "\n" for r in lines))
     assert train.main(FAST + ["--data", str(toy), "--out", str(tmp_path), "--max-steps", "1", "--eval-trials", "1",
-                              "--json"]) == 0
+                              "--json", "--overwrite"]) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert again["success_rate"] == summary["success_rate"] < 1.0
     code = train.main(FAST + ["--data", str(toy), "--out", str(tmp_path / "each"), "--max-steps", "1", "--eval-trials",
