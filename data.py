@@ -303,14 +303,14 @@ def preprocess_images(images, size: int, means: list, stds: list, *, train: bool
         raise DataError(f"preprocess_images: {len(means)} means and {len(stds)} stds, expected one pair per tower")
     B, H, W, _ = arr.shape
     if train or center_crop:
-        x = to_float(torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2))  # (B, 3, H, W)
+        x = to_float(torch.from_numpy(np.array(arr, order="C")).permute(0, 3, 1, 2))  # (B, 3, H, W), a copy
         x = crop_and_resize(x, crop_boxes(B, train, generator), (H, W)).clamp(0, 1)
         if train:
             x = _colour_jitter(x, generator)
         arr = to_uint8(x).permute(0, 2, 3, 1).numpy()  # OpenVLA hands the processor uint8 images
     if (H, W) != (size, size):
         arr = pil_resize(arr, size)
-    x = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float() / 255  # TVF.to_tensor
+    x = torch.from_numpy(np.array(arr, order="C")).permute(0, 3, 1, 2).float() / 255  # TVF.to_tensor
     towers = [(x - torch.tensor(m).view(1, 3, 1, 1)) / torch.tensor(s).view(1, 3, 1, 1) for m, s in zip(means, stds)]
     return torch.cat(towers, 1)  # (B, 3 * towers, S, S), DINO's channels first
 
@@ -862,20 +862,43 @@ def _make_batch(parts: list, width: int) -> Batch:
                  np.concatenate(indices))
 
 
+def task_positions(ds) -> dict:
+    """{task: positions of its transitions in `ds`} for a dataset or a view of one."""
+    episode_of = ds.dataset.episode_of[ds.indices] if isinstance(ds, DatasetView) else ds.episode_of
+    episodes = ds.dataset.episodes if isinstance(ds, DatasetView) else ds.episodes
+    tasks = np.array([e.task for e in episodes])[episode_of]  # (n,)
+    return {t: np.flatnonzero(tasks == t) for t in sorted(set(tasks.tolist()))}
+
+
+TARGET_SAMPLING = ("frames", "tasks")
+
+
 class TargetBank:
     """Batches from all target sets at once (or one: the EACH ablation; or with auxiliary tasks: the
-    "SFT + aux" baseline), every transition equally likely: a seeded permutation per epoch over their
-    union, dealt to ranks round-robin (rank r takes positions r, r + world_size, ...)."""
+    "SFT + aux" baseline).
 
-    def __init__(self, datasets, batch_size: int, seed: int, rank: int = 0, world_size: int = 1):
+    sampling "frames": every transition equally likely, a seeded permutation per epoch over their union,
+    dealt to ranks round-robin (rank r takes positions r, r + world_size, ...). sampling "tasks": every
+    task equally likely, then a frame of it, each batch seeded by (seed, batch, rank): the paper's step
+    counts (18.75K steps per suite alone, 7.5K per task in a ten-task mixture) weigh tasks equally, where
+    frames would give a short auxiliary task a few percent of a batch."""
+
+    def __init__(self, datasets, batch_size: int, seed: int, rank: int = 0, world_size: int = 1,
+                 sampling: str = "frames"):
         self.datasets = list(datasets.values()) if isinstance(datasets, dict) else list(datasets)
         self.sizes = np.array([len(d) for d in self.datasets])
         if not self.datasets or self.sizes.sum() < batch_size * world_size:
             raise DataError(f"TargetBank: {self.sizes.sum()} transitions, expected at least batch_size x "
                             f"world_size = {batch_size * world_size}")
+        if sampling not in TARGET_SAMPLING:
+            raise DataError(f"TargetBank: sampling {sampling!r}, expected one of {', '.join(TARGET_SAMPLING)}")
         self.batch_size, self.seed, self.rank, self.world_size = batch_size, seed, rank, world_size
+        self.sampling = sampling
         self.width = max(d.action_dim for d in self.datasets)
         self.epoch, self.cursor, self._shard = 0, 0, None
+        # (dataset index, positions) per task, for sampling "tasks"
+        self.tasks = [(k, pos) for k, d in enumerate(self.datasets) for pos in task_positions(d).values()]
+        self.batches = 0
 
     def _positions(self, epoch: int) -> np.ndarray:  # this rank's share of the epoch's permutation
         """Cut to a multiple of world_size, so every rank's share is equally long and the ranks roll over
@@ -884,6 +907,8 @@ class TargetBank:
         return order[:len(order) - len(order) % self.world_size][self.rank::self.world_size]
 
     def next_batch(self) -> Batch:
+        if self.sampling == "tasks":
+            return self._task_batch()
         picked = []
         while len(picked) < self.batch_size:
             if self._shard is None:
@@ -898,14 +923,26 @@ class TargetBank:
         parts = [(self.datasets[k], np.asarray(picked)[which == k] - starts[k]) for k in np.unique(which)]
         return _make_batch(parts, self.width)
 
+    def _task_batch(self) -> Batch:
+        rng = np.random.default_rng([self.seed, self.batches, self.rank])
+        self.batches += 1
+        picks: dict = {}  # dataset index -> positions
+        for t in rng.integers(len(self.tasks), size=self.batch_size):
+            k, positions = self.tasks[t]
+            picks.setdefault(k, []).append(positions[rng.integers(len(positions))])
+        return _make_batch([(self.datasets[k], np.array(p)) for k, p in sorted(picks.items())], self.width)
+
     def state_dict(self) -> dict:
-        return {"epoch": self.epoch, "cursor": self.cursor, "seed": self.seed, "sizes": self.sizes.tolist()}
+        return {"epoch": self.epoch, "cursor": self.cursor, "batches": self.batches, "seed": self.seed,
+                "sizes": self.sizes.tolist(), "sampling": self.sampling}
 
     def load_state_dict(self, state: dict) -> None:
-        if state["seed"] != self.seed or state["sizes"] != self.sizes.tolist():
-            raise DataError(f"TargetBank state for seed {state['seed']} and sizes {state['sizes']}, this bank has "
-                            f"seed {self.seed} and sizes {self.sizes.tolist()}")
+        theirs = (state["seed"], state["sizes"], state.get("sampling", "frames"))
+        if theirs != (self.seed, self.sizes.tolist(), self.sampling):
+            raise DataError(f"TargetBank state for seed, sizes, sampling {theirs}, this bank has "
+                            f"{(self.seed, self.sizes.tolist(), self.sampling)}")
         self.epoch, self.cursor, self._shard = state["epoch"], state["cursor"], None
+        self.batches = state.get("batches", 0)
 
 
 class ContextBank:

@@ -144,7 +144,7 @@ def test_patch_targets_name_the_patch_where_each_thing_is_drawn():
     world's position; the gripper is in exactly one patch, with its look."""
     bench = data.toy_benchmark("toy_object")
     frame, grid = tw.TOY_IMAGE_SIZE, 4
-    crop = round(frame * math.sqrt(data.CROP_AREA))
+    box = data.crop_boxes(1, train=False)[0].tolist()  # the evaluation's centre crop
     gripper_colours = [c for look in tw.GRIPPER_LOOK.values() for c in look]
     env, checked = bench.make_env(0), 0
     for state in bench.get_task_init_states(0)[:10]:
@@ -152,7 +152,7 @@ def test_patch_targets_name_the_patch_where_each_thing_is_drawn():
         w = env.world
         px = data.preprocess_images(obs["agentview_image"][::-1, ::-1], frame, [(0, 0, 0)], [(1, 1, 1)])[0]
         img = px.permute(1, 2, 0).numpy() * 255  # (S, S, 3) what the tower sees
-        present, xy, look = tw.patch_targets(w, frame, crop, grid)
+        present, xy, look = tw.patch_targets(w, frame, grid, box)
         assert present.sum() == 1 + len(w.kinds)
         for j, kind in enumerate(w.kinds):
             colour = np.array(tw.KINDS[kind].colour)
@@ -174,11 +174,11 @@ def test_patch_targets_name_the_patch_where_each_thing_is_drawn():
     assert checked >= 10
     w.arm[0] = w.pos[1]  # over the named object, then close: it is in the hand, no longer a patch of its kind
     env.step([0, 0, 0, 0, 0, 0, 1.0])
-    present, _, look = tw.patch_targets(w, frame, crop, grid)
+    present, _, look = tw.patch_targets(w, frame, grid, box)
     assert present[:, 1 + w.kinds[1]].sum() == 0 and look[present[:, 0] == 1] == [tw.LOOKS.index("holding")]
     side = data.toy_benchmark(tw.TOY_AUX)
     with pytest.raises(ValueError, match="front camera only"):
-        tw.patch_targets(side.make_env(0).world, frame, crop, grid)
+        tw.patch_targets(side.make_env(0).world, frame, grid, box)
 
 
 def _swap_bowls(state, n_arms=1):
@@ -609,6 +609,36 @@ def test_target_bank_normalises_pads_shards_and_resumes(toy_dir):
         assert _keys(got) == _keys(want) and np.array_equal(got.images, want.images)
     each = data.TargetBank([views[2]], 8, seed=0).next_batch()  # the EACH ablation: one suite
     assert set(each.datasets) == {"toy_goal"}
+
+
+def test_task_balanced_target_bank_weighs_every_task_alike(toy_dir):
+    """SFT + aux: 40 target tasks and 6 auxiliary ones, each drawn about 1 / 46 of the time with sampling "tasks";
+    with "frames", a task's share is its share of the transitions (the auxiliary ones are shorter)."""
+    suites, aux = data.open_toy_datasets(toy_dir, "5single+1bimanual")
+    views = [data.split_demos(s, 0.2, 0)[0] for s in suites.values()] + list(aux.values())
+    n_tasks = sum(len(data.task_positions(v)) for v in views)
+    assert n_tasks == 46
+    counts = {}
+    for sampling in data.TARGET_SAMPLING:
+        bank = data.TargetBank(views, 64, seed=0, sampling=sampling)
+        tasks = [t for _ in range(150) for t in bank.next_batch().tasks]  # 9600 draws
+        counts[sampling] = {t: tasks.count(t) / len(tasks) for t in set(tasks)}
+    balanced = np.array(list(counts["tasks"].values()))
+    assert len(balanced) == n_tasks and np.abs(balanced - 1 / n_tasks).max() < 0.4 / n_tasks  # binomial sd ~ 0.15 / 46
+    aux_tasks = {t for v in aux.values() for t in data.task_positions(v)}
+    frames_aux = sum(counts["frames"].get(t, 0) for t in aux_tasks)
+    total = sum(len(v) for v in views)
+    assert abs(frames_aux - sum(len(v) for v in aux.values()) / total) < 0.02  # frames: the transitions' share
+    assert abs(sum(counts["tasks"][t] for t in aux_tasks) - 6 / 46) < 0.02
+    a = data.TargetBank(views, 16, seed=1, sampling="tasks")
+    first = [a.next_batch() for _ in range(4)]
+    b = data.TargetBank(views, 16, seed=1, sampling="tasks")
+    b.load_state_dict({**a.state_dict(), "batches": 2})
+    assert [_keys(b.next_batch()) for _ in range(2)] == [_keys(x) for x in first[2:]]  # resumes where it was
+    other = data.TargetBank(views, 16, seed=1, rank=1, world_size=2, sampling="tasks")
+    assert _keys(other.next_batch()) != _keys(first[0])  # ranks draw apart
+    with pytest.raises(data.DataError, match="sampling"):
+        data.TargetBank(views, 16, seed=1, sampling="episodes")
 
 
 def test_context_bank_refresh_ranks_and_resume(toy_dir):
