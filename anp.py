@@ -146,7 +146,8 @@ class LatentPath(nn.Module):
 #   eq. (2)  log p(y_T | x_T, x_C, y_C) >= E_{q(z|s̄_T)}[ log p(y_T | x_T, r_T, z) ] - KL( q(z|s̄_T) || q(z|s̄_C) )
 #
 # MAR returns m = [r_T ; z] (or r_T alone, the paper's default); the VLA's LM head is the decoder
-# p(y_T | x_T, r_T, z). The KL is summed over dz and divided by B, the number of target pairs (ANP).
+# p(y_T | x_T, r_T, z). The batch is one target set with one z, so eq. (2) has one KL for the whole batch,
+# summed over dz; MetaVLA.forward weighs it against the batch's summed log-likelihood (both per target token).
 
 
 @dataclass
@@ -219,7 +220,7 @@ class MAR(nn.Module):
 
         Training with the stochastic path and y_T given: posterior q(z | s̄_T) from the batch's own
         (x_T, y_T) pairs, one z shared by the batch (one context set, one prior; the paper's s̄_T is a
-        mean over all target reps), and kl = KL(q(z|s̄_T) || q(z|s̄_C)).sum(-1) / B. The ANP's targets
+        mean over all target reps), and kl = KL(q(z|s̄_T) || q(z|s̄_C)).sum(-1), the set's one KL. The ANP's targets
         include its contexts; here the batch and the context bank are disjoint, so s̄_T uses the batch.
         Otherwise (eval, or no y_T) z = prior mean and kl = None.
         """
@@ -233,7 +234,7 @@ class MAR(nn.Module):
             posterior = self.latent(self._pairs(x_T, y_T, y_T_mask))  # q(z | s̄_T), batch shape (1, dz)
             prior = Normal(memory.prior_mu, memory.prior_sigma)
             z = posterior.rsample()  # (1, dz), reparameterised
-            kl = kl_divergence(posterior, prior).sum(-1)[0] / B
+            kl = kl_divergence(posterior, prior).sum(-1)[0]
         else:
             z, kl = memory.prior_mu, None  # never the target-informed posterior at eval (label leak)
         return torch.cat([r_T, z.expand(B, -1)], dim=-1), kl  # m = [r_T ; z]  (B, C + dz)

@@ -292,12 +292,20 @@ class TaskEnv:
 class VLAPolicy:
     """MetaVLA.predict_action, batched over a worker's environments, plus the gripper post-processing."""
 
-    def __init__(self, checkpoint: str, device: str, unnorm_key: str | None = None):
+    def __init__(self, checkpoint: str, device: str, unnorm_key: str | None = None, mar: str = "on",
+                 context: str = "trained", seed: int = DEFAULT_SEED):
         from metavla import MetaVLA
 
         self.model = MetaVLA.from_pretrained(checkpoint, device=device).eval()
         if self.model.config.action_dim != len(DUMMY_ACTION):
             raise EvalError(f"{checkpoint}: action_dim {self.model.config.action_dim}, the target suites act in 7-D")
+        if (mar == "off" or context != "trained") and self.model.mar is None:
+            flag = "--mar off" if mar == "off" else f"--context {context}"
+            raise EvalError(f"{flag}: {checkpoint} has no MAR (an SFT checkpoint), so there is no context to take apart")
+        if context == "shuffled":
+            self.model.shuffle_context(seed)
+        if mar == "off":
+            self.model.without_mar()
         self.image_size = self.model.config.image_size
         self.unnorm_key = unnorm_key
         self._keys: dict[str, str] = {}
@@ -347,7 +355,8 @@ class ExpertPolicy:
 def make_policy(spec: "RunSpec"):
     """A policy that cannot be built fails the whole run (one line), not each episode."""
     try:
-        return ExpertPolicy() if spec.policy == "expert" else VLAPolicy(spec.checkpoint, spec.device, spec.unnorm_key)
+        return ExpertPolicy() if spec.policy == "expert" else VLAPolicy(spec.checkpoint, spec.device, spec.unnorm_key,
+                                                                       spec.mar, spec.context, spec.seed)
     except EvalError:
         raise
     except Exception as e:
@@ -374,11 +383,13 @@ class RunSpec:
     video_trials: int = 1
     threads: int | None = None
     weights: str | None = None  # weights_stamp(checkpoint)
+    mar: str = "on"  # "off": W_m m left out of the logits (MetaVLA.without_mar)
+    context: str = "trained"  # "shuffled": the memory's actions permuted across its pairs (MetaVLA.shuffle_context)
 
     def run_fields(self, suite: str) -> dict:
         """What a result line records about the run, so that a resume cannot mix runs."""
         return {"policy": self.policy, "checkpoint": self.checkpoint, "weights": self.weights,
-                "wrong_instruction": self.wrong_instruction, "seed": self.seed,
+                "wrong_instruction": self.wrong_instruction, "seed": self.seed, "mar": self.mar, "context": self.context,
                 "max_steps": episode_limit(suite, self.max_steps)}
 
 
@@ -746,6 +757,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--seed", metavar="N", type=int, default=DEFAULT_SEED, help="random / numpy / torch seed (default 7, OpenVLA's)")
     a("--device", metavar="DEV", help="torch device (default: cuda if available, else cpu)")
     a("--unnorm-key", metavar="KEY", help="statistics key for all suites (default: the suite, or <suite>_no_noops)")
+    a("--mar", choices=("on", "off"), default="on", help="off: the same weights without MAR's W_m m in the logits")
+    a("--context", choices=("trained", "shuffled"), default="trained",
+      help="shuffled: the context memory's actions permuted across its pairs (seeded by --seed)")
     return p
 
 
@@ -754,6 +768,8 @@ def default_results_path(args, suites_text: str) -> Path:
     tag = f"{who}_{suites_text.replace(',', '+')}"
     tag += "_wrong-instruction" if args.wrong_instruction else ""
     tag += f"_max{args.max_steps}" if args.max_steps is not None else ""
+    tag += "_mar-off" if args.mar == "off" else ""
+    tag += f"_context-{args.context}" if args.context != "trained" else ""
     return Path("eval_results") / f"{tag}.jsonl"
 
 
@@ -766,6 +782,8 @@ def evaluate(argv=None) -> dict:
     if args.max_steps is not None and args.max_steps < 1:
         raise EvalError(f"--max-steps: must be at least 1, got {args.max_steps}")
     suites = parse_suites(args.suite)
+    if args.policy == "expert" and (args.mar != "on" or args.context != "trained"):
+        raise EvalError("--mar and --context take apart a checkpoint's MAR; --policy expert has none")
     if args.policy == "expert":
         if any(s in LIBERO_SUITES for s in suites):
             raise EvalError("--policy expert: the scripted expert exists only in the toy world (toy_* suites)")
@@ -800,7 +818,7 @@ def evaluate(argv=None) -> dict:
     threads = max(1, (os.cpu_count() or 1) // args.workers) if args.workers > 1 else None
     spec = RunSpec(args.policy, checkpoint, device, args.seed, args.max_steps, args.wrong_instruction, args.unnorm_key,
                    args.envs_per_worker, args.video_dir, args.video_trials, threads,
-                   weights=weights_stamp(checkpoint) if checkpoint else None)
+                   weights=weights_stamp(checkpoint) if checkpoint else None, mar=args.mar, context=args.context)
     episodes = [(s, t, k) for s in suites for t in tasks[s] for k in range(args.trials)]
     results = Path(args.results) if args.results else default_results_path(args, args.suite)
     expected = {ep: spec.run_fields(ep[0]) for ep in episodes}

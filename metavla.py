@@ -659,7 +659,7 @@ class VLAOutput:
     loss: torch.Tensor | None = None  # ce (+ plan_ce with plan tokens) (+ kl with the stochastic path)
     ce: torch.Tensor | None = None  # "imitation loss": mean CE over action tokens + EOS
     plan_ce: torch.Tensor | None = None  # mean CE over the plan tokens (config.plan_tokens), part of `loss`
-    kl: torch.Tensor | None = None
+    kl: torch.Tensor | None = None  # KL(q(z|s̄_T) || q(z|s̄_C)) of the batch, summed over dz (stochastic path)
     action_accuracy: torch.Tensor | None = None
     l1_loss: torch.Tensor | None = None  # L1 of decoded bin centres, normalised [-1, 1] space
     x_T: torch.Tensor | None = None  # (B, C) hidden state at the position predicting the first action token
@@ -757,6 +757,26 @@ class MetaVLA(nn.Module):
         w = self.llm.lm_head.weight
         self.mar.to(device=w.device, dtype=w.dtype)
         self.mar_head.to(device=w.device, dtype=w.dtype)
+        return self
+
+    # -- taking MAR's context apart (evaluate.py --mar off, --context shuffled) ------------------------------
+
+    def without_mar(self) -> MetaVLA:
+        """The same weights with MAR removed: logits = W h, without W_m m. If the context mattered, the
+        policy acts differently now."""
+        self.mar, self.mar_head, self.context, self._memory = None, None, None, None
+        self.config = replace(self.config, mar=False, mar_stochastic=False)
+        return self
+
+    def shuffle_context(self, seed: int) -> MetaVLA:
+        """The context memory with its actions permuted across its pairs (a seeded permutation): each x_C
+        keeps its place, its y_C (and mask) come from another pair. A MAR that reads which actions go with
+        which observations now reads noise; one that ignores them acts as before."""
+        if self.context is None:
+            raise ValueError("shuffle_context: this model has no context memory")
+        x_C, y_C, y_mask = self.context
+        perm = torch.randperm(len(x_C), generator=torch.Generator().manual_seed(seed)).to(y_C.device)
+        self.set_context(x_C, y_C[perm], y_mask[perm])
         return self
 
     # -- inputs ------------------------------------------------------------------------------------------
@@ -898,7 +918,11 @@ class MetaVLA(nn.Module):
                     rows = rows + bias[labelled.nonzero()[:, 0]]
                 metrics = labelled_metrics(rows, target, self.action_tokenizer, self.config.plan_tokens)
             out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = metrics
-            out.loss = out.ce + (0.0 if out.plan_ce is None else out.plan_ce) + (0.0 if kl is None else kl)
+            # eq. (2) is a bound on the batch's summed log-likelihood, with one KL for the batch (one target set,
+            # one z). The CE terms here are means per labelled token, so the KL is too: divided by the batch's
+            # labelled tokens (B x 8 actions and EOS; B x 13 with 5 plan tokens), not by B, which weighed it 8-13x.
+            kl_term = 0.0 if kl is None else kl / (full_labels != IGNORE_INDEX).sum()
+            out.loss = out.ce + (0.0 if out.plan_ce is None else out.plan_ce) + kl_term
         return out
 
     def label_actions(self, full_labels):

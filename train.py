@@ -9,7 +9,7 @@ One step (DESIGN.md, "One training step"):
      (no gradient) turns them into context pairs (x_C, y_C) and MAR's memory is rebuilt from them;
   2. the TargetBank yields a batch from all target suites at once (one model for every suite);
   3. images through the shared pipeline (train-time augmentation), prompts and actions into tokens;
-  4. MetaVLA.forward: loss = CE over action tokens + EOS (+ KL / |targets| with the stochastic path; + the
+  4. MetaVLA.forward: loss = CE over action tokens + EOS (+ KL / the batch's labelled tokens with the stochastic path; + the
      plan's CE with --plan-tokens);
   5. AdamW at a constant learning rate, no clipping (OpenVLA's finetune.py); `--cooldown c` takes the lr
      linearly to 0 over the last c of the steps, of stages 0 and 1 as of the VLA loop (the tiny run's 0.25).
@@ -85,9 +85,13 @@ class TrainConfig:
     K: int = 200  # context refresh period in steps (paper sec. 3.2.3)
     b_C: int = 32  # samples drawn from each context task at every refresh (paper sec. 3.2.3)
     context_fraction: float = 0.2  # share of each in-domain suite's demos held out as its context set
+    full_data: bool = False  # SFT only: learn from every target demo (default: MetaVLA's target split, the same demos)
+    target_sampling: str = ""  # "tasks" (each task alike) | "frames" (each frame alike); "" = tasks for SFT with
+    # auxiliary targets, whose short tasks frames would give a few percent of a batch; frames otherwise
     image_aug: bool = True  # random-resized crop + colour jitter (OpenVLA's LIBERO fine-tunes)
     vision_steps: int = 0  # stage 0, toy world only: pre-train the tower on the demos' states (0 = none)
     vision_batch_size: int = 64
+    vision_from: str = ""  # stage 0's tower from an earlier run's vision_tower.safetensors instead of training it again
     freeze_vision: bool = False  # keep the vision tower(s) fixed while the VLA trains
     ground_steps: int = 0  # stage 1, toy world only: the decoder answers "where should the gripper go?" (0 = none)
     plan_tokens: int = 0  # toy world only: before each action the decoder names its plan, PLAN_LAYOUTS[n] (5: gripper
@@ -121,6 +125,10 @@ class TrainConfig:
         if not 0 <= self.eval_trials <= toy_world.N_INIT_STATES:
             raise ValueError(f"--eval-trials must be 0 (none) to {toy_world.N_INIT_STATES} (the toy tasks' initial "
                              f"states), got {self.eval_trials}")
+        if self.target_sampling not in ("", *data.TARGET_SAMPLING):
+            raise ValueError(f"--target-sampling must be one of {', '.join(data.TARGET_SAMPLING)}, got {self.target_sampling!r}")
+        if self.full_data and self.uses_mar:
+            raise ValueError(f"--full-data is for --recipe sft: {self.recipe} holds out its context split by design")
         if self.plan_tokens not in (0, *PLAN_LAYOUTS):
             raise ValueError("--plan-tokens must be 0 (none), " + ", ".join(f"{n} ({what})" for n, what in PLAN_LAYOUTS.items())
                              + f"; got {self.plan_tokens}")
@@ -141,6 +149,12 @@ class TrainConfig:
     @property
     def uses_mar(self) -> bool:
         return self.recipe != "sft"
+
+    def sampling(self, has_aux: bool) -> str:
+        """The TargetBank's sampling: --target-sampling, or its default. The paper's step counts (18.75K per
+        suite alone, 7.5K per task in the ten-task mixture) weigh tasks alike; SFT + aux then gives the
+        auxiliary tasks their share, as the paper's co-training does."""
+        return self.target_sampling or ("tasks" if has_aux and not self.uses_mar else "frames")
 
 
 # Model fields that may be set from the command line (MAR sizes, image pipeline); the architecture
@@ -317,16 +331,18 @@ def target_suites(cfg: TrainConfig, suites: dict) -> dict:
 
 def make_banks(cfg: TrainConfig, suites: dict, aux: dict, rank: int, world: int):
     """The paper's two banks (sec. 3.2.2). MetaVLA: each in-domain suite split into target and context
-    demos; the context bank holds the context splits plus the auxiliary tasks. SFT: whole suites as
-    targets, auxiliary tasks as extra targets, no context bank."""
+    demos; the context bank holds the context splits plus the auxiliary tasks. SFT: the same target demos
+    (--full-data: whole suites), auxiliary tasks as extra targets, no context bank. So SFT and MetaVLA
+    differ in the recipe, not in the demonstrations they imitate."""
     chosen = target_suites(cfg, suites)
-    if not cfg.uses_mar:
-        targets = list(chosen.values()) + list(aux.values())
-        return data.TargetBank(targets, cfg.batch_size, cfg.seed, rank=rank, world_size=world), None
     splits = {name: data.split_demos(ds, cfg.context_fraction, cfg.seed) for name, ds in suites.items()}
+    sampling = cfg.sampling(bool(aux))
+    if not cfg.uses_mar:
+        targets = [ds if cfg.full_data else splits[name][0] for name, ds in chosen.items()] + list(aux.values())
+        return data.TargetBank(targets, cfg.batch_size, cfg.seed, rank=rank, world_size=world, sampling=sampling), None
     targets = [splits[name][0] for name in chosen]
     contexts = {name: split[1] for name, split in splits.items()} | aux
-    return (data.TargetBank(targets, cfg.batch_size, cfg.seed, rank=rank, world_size=world),
+    return (data.TargetBank(targets, cfg.batch_size, cfg.seed, rank=rank, world_size=world, sampling=sampling),
             data.ContextBank(contexts, cfg.b_C, cfg.K, cfg.seed))
 
 
@@ -708,6 +724,19 @@ def save_checkpoint(model, cfg, run: dict, step, optimizer, target_bank, context
     return path
 
 
+def load_vision_tower(model: mv.MetaVLA, path: Path) -> None:
+    """--vision-from: the towers take stage 0's tower of an earlier run (its --out/vision_tower.safetensors),
+    strictly: the same tower architecture, every key."""
+    if not path.is_file():
+        raise TrainError(f"--vision-from {path}: no such file (a run with --vision-steps writes {VISION_TOWER})")
+    tensors = loading.load_tensors(path)
+    want = model.towers.state_dict()
+    if tensors.keys() != want.keys() or any(tensors[k].shape != want[k].shape for k in want):
+        wrong = sorted(set(tensors) ^ set(want)) or [k for k in want if tensors[k].shape != want[k].shape]
+        raise TrainError(f"--vision-from {path}: not this model's tower (key {wrong[0]!r} differs)")
+    model.towers.load_state_dict(tensors)
+
+
 def load_train_state(out: Path) -> dict:
     loading.recover_directory(out / "checkpoint")  # a save that a crash interrupted between its renames
     path = out / "checkpoint" / "train_state.pt"
@@ -747,7 +776,8 @@ def losses_finite(loss: float, world: int, device) -> bool:
 
 
 # What a run writes into --out; --overwrite removes these, and nothing else the directory may hold.
-RUN_FILES = ("checkpoint", "metrics.jsonl", "train_config.json", "curves.png", "eval_results.jsonl")
+VISION_TOWER = "vision_tower.safetensors"  # stage 0's tower as it left stage 0 (for another run's --vision-from)
+RUN_FILES = ("checkpoint", "metrics.jsonl", "train_config.json", "curves.png", "eval_results.jsonl", VISION_TOWER)
 
 
 def check_out(out: Path, overwrite: bool) -> None:
@@ -872,6 +902,8 @@ def train(argv=None) -> dict:
         if args.threads < 0:
             raise TrainError(f"--threads must be 0 (torch's choice) or more, got {args.threads}")
         device = pick_device(args.device, world, local)
+        if cfg.vision_from and not Path(cfg.vision_from).is_file():
+            raise TrainError(f"--vision-from {cfg.vision_from}: no such file (a run with --vision-steps writes {VISION_TOWER})")
         if cfg.init and not cfg.init.startswith(loading.HUB_PREFIX):
             loading.resolve_path(cfg.init)  # a missing --init now, not after the data has loaded
     run = {"tiny": tiny, "model_overrides": overrides}
@@ -911,14 +943,20 @@ def train(argv=None) -> dict:
         if cfg.ground_steps and not resume:
             require_toy(target_suites(cfg, suites), "--ground-steps")
         plans = plan_labels(cfg, suites, aux, model)
+        if cfg.vision_from and not resume:
+            load_vision_tower(model, Path(cfg.vision_from))
     stages = {}  # stages 0 and 1: their figures join the summary
-    if cfg.vision_steps and not resume:  # a resumed run reads the pre-trained tower from its checkpoint
+    vision_tower = None  # stage 0's tower, written into --out for --vision-from
+    if cfg.vision_from and not resume:
+        stages = {"vision_from": cfg.vision_from}
+    elif cfg.vision_steps and not resume:  # a resumed run reads the pre-trained tower from its checkpoint
         stages = pretrain_vision(model, target_suites(cfg, suites), cfg, show=rank == 0)
         if rank == 0:
             print(f"stage 0: {cfg.vision_steps} vision steps in {stages['vision_seconds']:.0f} s; the tower finds the patch "
                   f"of {stages['vision_found']:.0%} of the things shown and places the gripper within "
                   f"{stages['vision_gripper_px']} px, objects within {stages['vision_object_px']} px (mean error per axis)",
                   file=sys.stderr)
+        vision_tower = {k: v.detach().clone() for k, v in model.towers.state_dict().items()}
     if cfg.freeze_vision:
         model.towers.requires_grad_(False)
     if cfg.ground_steps and not resume:
@@ -954,6 +992,8 @@ def train(argv=None) -> dict:
         if resume:
             truncate_metrics(out / "metrics.jsonl", start)
         (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+        if vision_tower is not None:
+            loading.save_tensors(vision_tower, out / VISION_TOWER)
         n_trainable = sum(p.numel() for p in trainable)
         print(f"recipe {cfg.recipe} | aux {cfg.aux} | targets {', '.join(target_suites(cfg, suites))} | "
               f"{n_trainable / 1e6:.2f}M trainable of {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M | "
@@ -1024,29 +1064,30 @@ def train(argv=None) -> dict:
         if cfg.eval_trials:
             if start < cfg.max_steps:  # new weights: results an earlier run left in OUT (same flags) are not theirs
                 (out / "eval_results.jsonl").unlink(missing_ok=True)
-            summary.update(closed_loop(ckpt, sorted(target_suites(cfg, suites)), cfg, device, out))
+            summary.update(closed_loop(ckpt, sorted(target_suites(cfg, suites)), cfg.eval_trials, device,
+                                       out / "eval_results.jsonl"))
     if world > 1:
         torch.distributed.destroy_process_group()
     return summary
 
 
-def closed_loop(ckpt: Path, suites: list, cfg: TrainConfig, device, out: Path) -> dict:
+def closed_loop(ckpt: Path, suites: list, trials: int, device, results: Path, flags=()) -> dict:
     """After training: success rates on the target suites through evaluate.py's rollout loop (toy suites
-    only: LIBERO evaluation is its own, much longer, command)."""
+    only: LIBERO evaluation is its own, much longer, command). `flags`: more of evaluate.py's (--mar off)."""
     toy = [s for s in suites if s.startswith("toy_")]
     if not toy:
         return {}
     # Toy environments are cheap: a suite's episodes all step together, one batched policy call per step (the
     # default of 10 suits LIBERO's simulators; measured here: toy_spatial + toy_long in 21 s against 36 s).
-    batch = max(len(toy_world.SUITES[s]) for s in toy) * cfg.eval_trials
+    batch = max(len(toy_world.SUITES[s]) for s in toy) * trials
     # On CPU, one worker process per thread the run had (at most one per suite), each with its share of the cores
     # (evaluate.py): decoding a batch of 50 one token at a time is mostly per-op overhead, which a second thread
     # does not share but a second process does (the tiny run's 200 episodes on 2 cores: 22 s against 31 s in one
     # process; the same successes).
     workers = 1 if torch.device(device).type != "cpu" else min(len(toy), torch.get_num_threads())
-    result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", ",".join(toy), "--trials", str(cfg.eval_trials),
+    result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", ",".join(toy), "--trials", str(trials),
                                 "--envs-per-worker", str(batch), "--workers", str(workers),
-                                "--results", str(out / "eval_results.jsonl"), "--device", str(device)])
+                                "--results", str(results), "--device", str(device), *flags])
     return {"success_rate": result["success_rate"],
             "per_suite": {k: v["success_rate"] for k, v in result["suites"].items()}}
 

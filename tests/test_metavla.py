@@ -278,6 +278,68 @@ def test_training_logits_at_labelled_positions_only_give_the_same_loss_and_gradi
         torch.testing.assert_close(grads[1][n], grads[0][n], rtol=1e-4, atol=1e-6, msg=n)
 
 
+def test_the_kl_is_weighted_per_labelled_token_as_the_ce():
+    """Eq. (2) bounds the batch's summed log-likelihood with one KL for the batch. The CE terms are means per
+    labelled token, so the loss adds the KL divided by the batch's labelled tokens (3 samples x (7 actions,
+    EOS and 2 plan tokens) = 30), not by the 3 samples, which would weigh it 10x."""
+    torch.manual_seed(0)
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(plan_tokens=2, mar=True, mar_stochastic=True)).train()
+    model.set_context(torch.randn(6, 128), torch.rand(6, 14) * 2 - 1, torch.ones(6, 14, dtype=torch.bool))
+    actions = np.random.default_rng(1).uniform(-1, 1, (3, 7))
+    plans = np.array([[300, 400], [350, 17], [5, 6]])
+    ids, mask, labels = model.tokenize(["open the drawer", "put the bowl on the plate", "turn on the stove"],
+                                       actions, plans=plans)
+    out = model(torch.randn(3, 3, 64, 64), ids, mask, labels, all_logits=False)
+    assert (labels != mv.IGNORE_INDEX).sum() == 3 * (7 + 1 + 2)
+    assert out.kl.item() > 1e-4  # the posterior sees the batch's actions, the prior the context's
+    torch.testing.assert_close(out.loss, out.ce + out.plan_ce + out.kl / 30)
+
+
+def mar_model(seed=0):
+    """A tiny MetaVLA whose MAR speaks: W_m random (it starts at zero), a context memory of 8 pairs."""
+    torch.manual_seed(seed)
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(mar=True)).eval()
+    with torch.no_grad():
+        model.mar_head.weight.normal_(0, 0.5)
+    actions = torch.rand(8, 14) * 2 - 1
+    model.set_context(torch.randn(8, 128), actions, torch.ones(8, 14, dtype=torch.bool))
+    return model
+
+
+def test_without_mar_gives_exactly_the_logits_of_the_same_weights_without_mar():
+    """--mar off: the backbone's logits alone, W h: those of an SFT model holding the same weights."""
+    model = mar_model()
+    ids, mask, _ = model.tokenize(["open the drawer", "put the bowl on the plate"])
+    px = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        with_mar = model(px, ids, mask).logits
+        sft = mv.MetaVLA(mv.MetaVLAConfig.tiny()).eval()
+        sft.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("mar")})
+        plain = sft(px, ids, mask).logits
+        off = model.without_mar()(px, ids, mask).logits
+    assert torch.equal(off, plain) and not torch.allclose(with_mar, plain)
+    assert model.mar is None and model.context is None and not model.config.mar
+
+
+def test_a_shuffled_context_moves_the_logits_and_keeps_the_pairs_observations():
+    """--context shuffled: each x_C keeps its place, the actions (and their masks) move to other pairs, by a
+    seeded permutation; MAR's output, and so the logits, change."""
+    model = mar_model()
+    x_C, y_C, _ = model.context
+    ids, mask, _ = model.tokenize(["open the drawer"])
+    px = torch.randn(1, 3, 64, 64)
+    with torch.no_grad():
+        before = model(px, ids, mask).logits
+        model.shuffle_context(seed=7)
+        after = model(px, ids, mask).logits
+    x_S, y_S, _ = model.context
+    assert torch.equal(x_S, x_C) and not torch.equal(y_S, y_C)
+    assert sorted(map(tuple, y_S.tolist())) == sorted(map(tuple, y_C.tolist()))  # the same actions, moved
+    assert (after - before).abs().max() > 1e-3
+    again = mar_model().shuffle_context(seed=7).context[1]
+    assert torch.equal(again, y_S)
+
+
 def test_predict_action_decodes_the_plan_first(tiny):
     """With plan tokens the greedy decoder names the plan (its token ids come back), then the action follows from
     it: the first action token is the argmax after prompt + plan."""

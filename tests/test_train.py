@@ -90,8 +90,17 @@ def test_each_recipe_trains_and_acts(toy, tmp_path, recipe, aux):
     bench = data.toy_benchmark("toy_goal")
     env = bench.make_env(0)
     obs = env.set_init_state(bench.get_task_init_states(0)[0])
-    action = model.predict_action(obs["agentview_image"][::-1, ::-1], bench.get_task(0).language, unnorm_key="toy_goal")
+    image = obs["agentview_image"][::-1, ::-1]
+    action = model.predict_action(image, bench.get_task(0).language, unnorm_key="toy_goal")
     assert action.shape == (7,)
+    if model.mar is not None:  # the trained MAR reads its memory's actions: moving them moves the logits
+        model.eval()
+        ids, mask, _ = model.tokenize([bench.get_task(0).language])
+        with torch.no_grad():
+            px = model.preprocess(image[None])
+            before = model(px, ids, mask).logits
+            after = model.shuffle_context(seed=1)(px, ids, mask).logits
+        assert not torch.equal(before, after)
 
 
 def test_each_ablation_targets_one_suite(toy, tmp_path):
@@ -616,3 +625,44 @@ def test_closed_loop_evaluation_after_training(toy, tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(summary["per_suite"]) == {"toy_goal"}  # --each: the one suite it trained on
     assert len((tmp_path / "each" / "eval_results.jsonl").read_text().splitlines()) == 10
+
+
+def test_sft_imitates_metavlas_target_demos_and_samples_tasks_with_aux(toy):
+    """SFT and MetaVLA imitate the same demos (the target split; --full-data: all of them). SFT with auxiliary
+    targets draws each task alike by default; without them, and MetaVLA always, frames alike."""
+    def bank(**flags):
+        cfg = train.TrainConfig(data=str(toy), batch_size=4, context_fraction=0.5, **flags)
+        return train.make_banks(cfg, *train.load_suites(cfg, True), 0, 1)[0]
+
+    def demos(b):
+        return {(d.name, int(i)) for d in b.datasets for i in getattr(d, "indices", range(len(d)))}
+
+    sft, meta, full = bank(recipe="sft"), bank(recipe="metavla"), bank(recipe="sft", full_data=True)
+    assert demos(sft) == demos(meta) and len(demos(full)) > len(demos(sft))
+    assert (sft.sampling, meta.sampling) == ("frames", "frames")
+    assert bank(recipe="sft", aux="3single").sampling == "tasks"
+    assert bank(recipe="metavla", aux="3single").sampling == "frames"
+    assert bank(recipe="sft", aux="3single", target_sampling="frames").sampling == "frames"
+    with pytest.raises(ValueError, match="--full-data is for --recipe sft"):
+        train.TrainConfig(recipe="metavla", full_data=True)
+    with pytest.raises(ValueError, match="--target-sampling"):
+        train.TrainConfig(target_sampling="episodes")
+
+
+def test_vision_from_reads_stage_zeros_tower_instead_of_training_it(toy, tmp_path, capsys):
+    """The first run writes its stage-0 tower; a second run with --vision-from starts from it (no stage 0),
+    and a tower of another shape, or a missing file, is refused in one line before anything trains."""
+    run(toy, tmp_path / "a", "--max-steps", "1")
+    tower = tmp_path / "a" / train.VISION_TOWER
+    saved = loading.load_tensors(tower)
+    run(toy, tmp_path / "b", "--max-steps", "1", "--vision-from", str(tower), "--vision-steps", "0")
+    b = weights(tmp_path / "b" / "checkpoint")
+    assert saved and all(torch.equal(b[f"towers.{k}"], v) for k, v in saved.items())  # frozen, as --tiny keeps it
+    assert not (tmp_path / "b" / train.VISION_TOWER).exists()
+    wrong = dict(saved)
+    wrong[next(iter(wrong))] = torch.zeros(3)
+    loading.save_tensors(wrong, tmp_path / "wrong.safetensors")
+    for path, message in ((tmp_path / "wrong.safetensors", "not this model's tower"), (tmp_path / "none", "no such file")):
+        code = train.main(FAST + ["--data", str(toy), "--out", str(tmp_path / "c"), "--vision-from", str(path)])
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert code == 2 and f"--vision-from {path}: {message}" in err and not (tmp_path / "c").exists()

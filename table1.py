@@ -1,0 +1,231 @@
+"""The paper's table 1 at toy scale: SFT and MetaVLA, with and without the auxiliary tasks, over seeds.
+
+    python table1.py                          # 5 rows x seeds 7, 8, 9, the tiny run's settings
+    python table1.py --seeds 7 --rows sft,metavla --max-steps 300    # a reduced table (train.py flags pass on)
+
+The paper's table 1 (sec. 4, LIBERO, four suites' average): SFT-4LIBERO 76.2; SFT co-trained on the
+auxiliary tasks 8.6; MetaVLA 77.8; MetaVLA with the auxiliary tasks in its context bank 79.3. Here each row is
+`train.py --tiny` with one recipe and one auxiliary setting, everything else the tiny run's. The auxiliary
+rows take the toy tasks that stand in for the paper's six GR00T tasks (`--aux 5single+1bimanual`: five tasks
+seen by another camera, one of another embodiment; docs/toy_world.md).
+
+- Rows of one seed share stage 0: the first row trains the vision tower, the others read it (`--vision-from`).
+- The MetaVLA rows are evaluated twice more, with MAR's context taken apart (evaluate.py `--mar off`,
+  `--context shuffled`): if MetaVLA's success comes from its context, these should fall.
+- Resumable: a run whose line is in results.jsonl is not run again; an interrupted one resumes from its last
+  save (every SAVE_EVERY steps).
+- Writes OUT/results.jsonl (one line per run), OUT/table1.md (mean and min-max over seeds) and OUT/table1.png
+  (a bar per row and suite, each seed a dot).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import train
+
+AUX = "5single+1bimanual"  # the toy stand-in for the paper's six GR00T tasks
+ROWS = {  # name: (the paper's row and its LIBERO average, train.py flags beyond --tiny)
+    "sft": ("SFT-4LIBERO (76.2)", ["--recipe", "sft"]),
+    "sft+aux": ("SFT co-trained on the auxiliary tasks (8.6)", ["--recipe", "sft", "--aux", AUX]),
+    "metavla": ("MetaVLA (77.8)", ["--recipe", "metavla"]),
+    "metavla+aux": ("MetaVLA, auxiliary tasks in the context bank (79.3)", ["--recipe", "metavla", "--aux", AUX]),
+    "metavla-stochastic": ("MetaVLA-stochastic (not in table 1)", ["--recipe", "metavla-stochastic"]),
+}
+ABLATIONS = {"mar-off": ["--mar", "off"], "context-shuffled": ["--context", "shuffled"]}  # evaluate.py flags
+SUITES = ("toy_spatial", "toy_object", "toy_goal", "toy_long")
+SAVE_EVERY = 500  # an interrupted run loses at most this many steps
+SEEDS = "7,8,9"
+
+
+class TableError(ValueError):
+    """A bad flag; printed as one line."""
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="Any other flag is train.py's, given to every run (e.g. --max-steps 300).")
+    p.add_argument("--seeds", default=SEEDS, help=f"comma-separated training seeds (default {SEEDS})")
+    p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows (default all: {', '.join(ROWS)})")
+    p.add_argument("--out", default="runs/table1", help="the table's directory (default runs/table1)")
+    args, train_flags = p.parse_known_args(argv)
+    try:
+        args.seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        raise TableError(f"--seeds {args.seeds}: expected comma-separated integers, e.g. 7,8,9") from None
+    args.rows = args.rows.split(",")
+    unknown = [r for r in args.rows if r not in ROWS]
+    if unknown:
+        raise TableError(f"--rows: unknown row {unknown[0]!r}, expected some of {', '.join(ROWS)}")
+    fixed = {"--recipe", "--aux", "--aux-data", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json"}
+    clash = [f for f in train_flags if f.split("=")[0] in fixed]
+    if clash:
+        raise TableError(f"{clash[0]}: the table sets it for each run; give the other train.py flags only")
+    for name in args.rows:  # train.py's own checks of every run's flags, before the first run starts
+        try:
+            train.parse_args(run_argv(args, name, args.seeds[0], Path(args.out) / "check", train_flags))
+        except SystemExit:
+            raise TableError(f"train.py refuses the flags {' '.join(train_flags)} (see python train.py --help)") from None
+        except train.TrainError as e:
+            raise TableError(f"row {name}: {e}") from None
+    return args, train_flags
+
+
+def run_dir(out: Path, name: str, seed: int) -> Path:
+    return out / f"seed{seed}" / name
+
+
+def run_argv(args, name: str, seed: int, out: Path, train_flags, vision_from: Path | None = None) -> list:
+    argv = ["--tiny", *ROWS[name][1], "--seed", str(seed), "--save-every", str(SAVE_EVERY), *train_flags]
+    if vision_from is not None:
+        argv += ["--vision-from", str(vision_from)]
+    return argv + ["--out", str(out)]
+
+
+def train_run(argv: list, out: Path) -> dict:
+    """One train.py run in its own process (fresh RNG, threads and memory), resumed when an earlier one was
+    cut off after a save; its stderr (progress bars) passes through."""
+    state = out / "checkpoint" / "train_state.pt"
+    if state.exists():
+        argv = ["--resume", str(out), "--json"]
+    elif out.exists():
+        argv = [*argv, "--overwrite", "--json"]  # cut off before its first save: nothing to keep
+    else:
+        argv = [*argv, "--json"]
+    done = subprocess.run([sys.executable, str(Path(train.__file__)), *argv], stdout=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        raise TableError(f"train.py {' '.join(argv)} failed (exit {done.returncode}); its error is above")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def read_results(path: Path) -> dict:
+    """{(row, seed): line} of the finished runs."""
+    if not path.exists():
+        return {}
+    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return {(r["row"], r["seed"]): r for r in lines}
+
+
+def run_table(args, train_flags) -> list:
+    out = Path(args.out)
+    results_path = out / "results.jsonl"
+    done = read_results(results_path)
+    out.mkdir(parents=True, exist_ok=True)
+    total = len(args.rows) * len(args.seeds)
+    for seed in args.seeds:
+        tower = None  # the first row of the seed trains stage 0; the others read its tower
+        for name in args.rows:
+            where = run_dir(out, name, seed)
+            trained_tower = where / train.VISION_TOWER
+            if (name, seed) in done:
+                tower = tower or (trained_tower if trained_tower.exists() else None)
+                continue
+            print(f"table1: {name}, seed {seed} ({len(done) + 1} of {total})", file=sys.stderr)
+            t0 = time.time()
+            summary = train_run(run_argv(args, name, seed, where, train_flags, tower), where)
+            tower = tower or (trained_tower if trained_tower.exists() else None)
+            line = {"row": name, "recipe": summary["recipe"], "aux": summary["aux"], "seed": seed,
+                    "steps": summary["steps"], "train_seconds": summary["seconds"], "checkpoint": summary["checkpoint"],
+                    "vision_from": summary.get("vision_from"), "success_rate": summary.get("success_rate"),
+                    "per_suite": summary.get("per_suite")}
+            if summary["recipe"] != "sft" and summary.get("per_suite"):
+                trials = json.loads((where / "train_config.json").read_text())["eval_trials"]
+                line["ablations"] = {
+                    ab: train.closed_loop(Path(summary["checkpoint"]), sorted(summary["per_suite"]), trials,
+                                          train.mv.torch_device(None), where / f"eval_{ab}.jsonl", flags)
+                    for ab, flags in ABLATIONS.items()}
+            line["wall_seconds"] = round(time.time() - t0, 1)
+            with open(results_path, "a") as f:
+                f.write(json.dumps(line) + "\n")
+            done[(name, seed)] = line
+    return [done[(n, s)] for n in args.rows for s in args.seeds]
+
+
+# ----------------------------------------------------------------------------------------------------
+# The table and the chart
+
+
+def table_rows(lines: list) -> list:
+    """[(label, {column: [rate per seed]})] with the ablations after their row; columns: overall, each suite."""
+    out = []
+    for name in dict.fromkeys(line["row"] for line in lines):
+        mine = [line for line in lines if line["row"] == name]
+        variants = [(ROWS[name][0], [(m["success_rate"], m["per_suite"]) for m in mine])]
+        for ab in ABLATIONS:
+            if all(ab in m.get("ablations", {}) for m in mine):
+                variants.append((f"{ROWS[name][0]}, evaluated with --{ab.replace('-', ' ', 1)}",
+                                 [(m["ablations"][ab]["success_rate"], m["ablations"][ab]["per_suite"]) for m in mine]))
+        for label, runs in variants:
+            columns = {"overall": [r for r, _ in runs]}
+            for suite in SUITES:
+                columns[suite] = [per[suite] for _, per in runs if suite in per]
+            out.append((label, columns))
+    return out
+
+
+def markdown(lines: list) -> str:
+    seeds = sorted({line["seed"] for line in lines})
+    head = ["row", "overall", *SUITES]
+    text = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for label, columns in table_rows(lines):
+        cells = []
+        for key in head[1:]:
+            v = [100 * x for x in columns[key]]
+            cells.append("" if not v else f"{statistics.mean(v):.1f}" + (f" ({min(v):.0f}-{max(v):.0f})" if len(v) > 1 else ""))
+        text.append(f"| {label} | " + " | ".join(cells) + " |")
+    hours = sum(line["wall_seconds"] for line in lines) / 3600
+    text.append("")
+    text.append(f"Success rate in %, mean over seeds {', '.join(map(str, seeds))} (min-max in brackets); "
+                f"{lines[0]['steps']} steps per run; {hours:.1f} h of runs in all.")
+    return "\n".join(text) + "\n"
+
+
+def chart(lines: list, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = table_rows(lines)
+    keys = ["overall", *SUITES]
+    fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(keys), 4.2))
+    width = 0.8 / len(rows)
+    for i, (label, columns) in enumerate(rows):
+        xs = [k + (i - (len(rows) - 1) / 2) * width for k in range(len(keys))]
+        means = [100 * statistics.mean(columns[k]) if columns[k] else 0.0 for k in keys]
+        ax.bar(xs, means, width * 0.95, label=label, alpha=0.8)
+        for x, key in zip(xs, keys):
+            ax.scatter([x] * len(columns[key]), [100 * v for v in columns[key]], s=9, color="black", zorder=3)
+    ax.set_xticks(range(len(keys)), keys)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.set_title("Table 1 at toy scale: bars the mean over seeds, dots the seeds")
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    try:
+        args, train_flags = parse_args(argv)
+        lines = run_table(args, train_flags)
+    except TableError as e:
+        sys.stderr.write(f"table1.py: error: {e}\n")
+        return 2
+    out = Path(args.out)
+    (out / "table1.md").write_text(markdown(lines))
+    chart(lines, out / "table1.png")
+    print(markdown(lines))
+    print(f"{out / 'results.jsonl'}\n{out / 'table1.md'}\n{out / 'table1.png'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

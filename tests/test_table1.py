@@ -1,0 +1,73 @@
+"""table1.py: a reduced table (one seed, two rows, two steps) end to end, its resumption, its bad flags."""
+import json
+import subprocess
+
+import pytest
+
+import data
+import table1
+import train
+
+FAST = ["--batch-size", "4", "--K", "2", "--b-C", "2", "--eval-trials", "1", "--log-every", "1",
+        "--context-fraction", "0.5", "--vision-steps", "2", "--vision-batch-size", "4", "--max-steps", "2"]
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    root = tmp_path_factory.mktemp("toy")
+    data.make_toy_demos(root, n_per_task=2, progress=False)
+    return root
+
+
+def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "table"
+    argv = ["--seeds", "7", "--rows", "sft,metavla", "--out", str(out), "--data", str(toy), *FAST]
+    assert table1.main(argv) == 0
+    lines = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert [(r["row"], r["recipe"], r["seed"], r["steps"]) for r in lines] == [("sft", "sft", 7, 2), ("metavla", "metavla", 7, 2)]
+    sft, meta = lines
+    # the second row of the seed read the first row's stage-0 tower
+    assert sft["vision_from"] is None and meta["vision_from"] == str(out / "seed7" / "sft" / train.VISION_TOWER)
+    for r in lines:
+        assert set(r["per_suite"]) == set(table1.SUITES) and 0 <= r["success_rate"] <= 1
+    assert "ablations" not in sft and set(meta["ablations"]) == set(table1.ABLATIONS)
+    table = (out / "table1.md").read_text()
+    assert "| SFT-4LIBERO (76.2) |" in table and "evaluated with --mar off" in table
+    assert "evaluated with --context shuffled" in table and (out / "table1.png").stat().st_size > 0
+    capsys.readouterr()
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished run ran again")
+    monkeypatch.setattr(subprocess, "run", no_training)
+    assert table1.main(argv) == 0  # every run is in results.jsonl: only the table is written again
+    assert (out / "results.jsonl").read_text().count("\n") == 2
+
+
+def test_an_interrupted_run_resumes_and_one_killed_before_its_first_save_starts_over(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_run(cmd, **kwargs):
+        seen.append(cmd[2:])
+        return subprocess.CompletedProcess(cmd, 0, stdout=json.dumps({"recipe": "sft"}) + "\n")
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    saved, unsaved, new = tmp_path / "saved", tmp_path / "unsaved", tmp_path / "new"
+    (saved / "checkpoint").mkdir(parents=True)
+    (saved / "checkpoint" / "train_state.pt").write_bytes(b"")
+    unsaved.mkdir()
+    for out in (saved, unsaved, new):
+        table1.train_run(["--tiny", "--out", str(out)], out)
+    assert seen == [["--resume", str(saved), "--json"], ["--tiny", "--out", str(unsaved), "--overwrite", "--json"],
+                    ["--tiny", "--out", str(new), "--json"]]
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--rows", "sft,best"], "--rows: unknown row 'best'"),
+    (["--seeds", "7,x"], "--seeds 7,x: expected comma-separated integers"),
+    (["--recipe", "sft"], "--recipe: the table sets it for each run"),
+    (["--lr", "-1"], "row sft: --lr must be a positive number"),
+    (["--max-stepz", "3"], "train.py refuses the flags --max-stepz 3"),
+])
+def test_bad_flags_are_one_line_before_any_run(flags, message, tmp_path, capsys):
+    assert table1.main(["--out", str(tmp_path / "t"), *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert message in err[-1] and err[-1].startswith("table1.py: error:") and not (tmp_path / "t").exists()
