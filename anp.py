@@ -13,7 +13,7 @@ ELBO estimates (one reparameterised z, as in the reference), and the ANP paper's
 
 References: MetaVLA paper s.3.2.1 "Architecture", eq. (1) and (2), appendix "Model Architecture" and
 the symbol table; Kim et al. 2019 "Attentive Neural Processes" and DeepMind's
-`attentive_neural_process.ipynb` (neural-processes repo); ../shared/REFERENCE.md s.7.
+`attentive_neural_process.ipynb` (google-deepmind/neural-processes).
 
 Shape legend: B batch (curves, or VLA samples), N set size, Nc context pairs, Nt target points,
 C model width (hidden), nh heads, hs head size C // nh, dz latent size, x_dim / y_dim feature widths.
@@ -78,6 +78,7 @@ class AttentionBlock(nn.Module):
         k = self.k_proj(key).view(B, Nk, nh, C // nh).transpose(1, 2)  # (B, nh, Nk, hs)
         v = self.v_proj(value).view(B, Nk, nh, C // nh).transpose(1, 2)  # (B, nh, Nk, hs)
         mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, Nk), True = attend
+        # Attention(q, k, v) = softmax(q k^T / sqrt(hs)) v per head, masked keys left out of the softmax
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, nh, Nq, hs)
         a = a.transpose(1, 2).reshape(B, Nq, C)  # (B, Nq, C)
         return self.proj(self.norm(query + self.out_proj(a)))  # (B, Nq, C)
@@ -278,7 +279,7 @@ def NP(**kwargs):
     return ANP(attentive=False, **kwargs)
 
 
-# Negative eq. (2) per target point, the ANP convention (REFERENCE s.7), z ~ q(z | s̄_T) sampled once:
+# Negative eq. (2) per target point, the convention of the ANP notebook's `LatentModel`, z ~ q(z | s̄_T) sampled once:
 #   loss = mean_{b, t} -log N(y_bt | mu(r_bt, z_b, x_bt), sigma(.)) + mean_b KL(q(z|s̄_T,b) || q(z|s̄_C,b)) / Nt
 # With sigma >= 0.1 the NLL per point cannot go below 0.5 log(2 pi) + log(0.1) = -1.3836.
 
@@ -289,7 +290,7 @@ def elbo_loss(p_y, y_T, kl):
 
 
 # ----------------------------------------------------------------------------------------------------
-# 1-D Gaussian-process data (REFERENCE s.7, the reference notebook's GPCurvesReader)
+# 1-D Gaussian-process data (the ANP notebook's GPCurvesReader)
 
 GP = dict(lengthscale=(0.1, 0.6), signal=(0.1, 1.0), noise=0.02, x_range=(-2.0, 2.0),
           context=(3, 49), extra_targets=(2, 50), batch=16)

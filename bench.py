@@ -29,8 +29,8 @@ What it leaves out: accuracy (tests/ and evaluate.py hold those), multi-GPU runs
 builds (both models call torch's scaled_dot_product_attention).
 
 References: the MetaVLA paper, "Efficiency Discussion" and appendix "Experiment Details" (MAR adds
-0.3 ms/token, about 5.5 % latency, on one RTX 4090); OpenVLA's sequence layout (REFERENCE.md s.2-3:
-[BOS, 256 patches, prompt, 7 action tokens]); issue 8 (the targets).
+0.3 ms/token, about 5.5 % latency, on one RTX 4090); OpenVLA's sequence layout (openvla-7b's
+`modeling_prismatic.py`: [BOS, 256 patches, prompt, 7 action tokens]); docs/benchmarks.md (the targets).
 """
 from __future__ import annotations
 
@@ -65,7 +65,7 @@ ROOT = Path(__file__).resolve().parent
 THREADS = 1  # torch threads for in-process timings: one core of the two, steadier when others share them
 # LIBERO-spatial task 0 (the first instruction of the suite every table starts with).
 INSTRUCTION = "pick up the black bowl between the plate and the ramekin and place it on the plate"
-OPENVLA_PATCHES = 256  # 224 px / 14 px patches, squared (REFERENCE s.3)
+OPENVLA_PATCHES = 256  # 224 px / 14 px patches, squared (openvla-7b's config.json)
 OPENVLA_PROMPT_TOKENS = 40  # "In: What action should the robot take to ...?\nOut: " in Llama-2 SentencePiece ids
 ACTION_DIM = 7
 # A ~100M-parameter Llama (124M with its 32064 x 768 embedding and head): the "small real model" shape.
@@ -700,7 +700,7 @@ class WordTokenizer:
     """A stand-in for Llama-2's SentencePiece model (no tokenizer.model exists here): one id per word or
     punctuation mark, which puts OpenVLA's prompt near its real length (31 ids here, ~40 with SentencePiece)."""
 
-    bos_id, eos_id, space_id = 1, 2, 29871  # Llama-2's ids (REFERENCE s.2)
+    bos_id, eos_id, space_id = 1, 2, 29871  # Llama-2's tokenizer.model
     first_id, n_ids = 3, 30000  # below the action ids (the last 256 of 32000)
 
     def encode(self, text: str) -> list[int]:

@@ -9,7 +9,7 @@ Read top to bottom:
   2. the image pipeline shared by training and evaluation (crop, resize, colour jitter, per-tower
      normalisation)
   3. writing LIBERO-layout HDF5 files, and the toy demos (`make_toy_demos`); the toy world itself
-     (tasks, expert, renderer, environment, benchmark) lives in toy_world.py and is re-exported here
+     (tasks, expert, renderer, environment, benchmark) lives in toy_world.py
   4. readers: `LiberoSuite` (official and OpenVLA no_noops HDF5 layouts) and `LeRobotDataset` (GR00T's
      LeRobot v2.0 layout), both lazy: actions in memory, images read on demand
   5. the banks of paper sec. 3.2.2: the demo-level target/context split, `TargetBank` (one batch from
@@ -19,9 +19,12 @@ What it leaves out: TFDS/RLDS (OpenVLA's loader; we read the HDF5 files it was b
 demos in the simulator (OpenVLA's no_noops regeneration replays without no-ops and drops failed replays;
 filtering here only drops the transitions), proprioception and wrist images (the model reads one camera).
 
-References: REFERENCE.md s.1 (statistics, normalisation, gripper), s.4 (augmentation, centre crop),
-s.5 (LIBERO HDF5 layout, no-op rule), s.6 (GR00T LeRobot layout); paper sec. 3.2.2 "Data Banks",
-"Training Protocols" (K = 200, b_C = 32); CONTRACT.md (the API below).
+References: OpenVLA `prismatic/vla/datasets/rlds/utils/data_utils.py` (statistics, BOUNDS_Q99
+normalisation), `prismatic/vla/datasets/rlds/oxe/transforms.py` (LIBERO's gripper), `vla-scripts/finetune.py`
+and `prismatic/vla/datasets/rlds/dataset.py` (augmentation), `experiments/robot/openvla_utils.py` (centre
+crop), `experiments/robot/libero/regenerate_libero_dataset.py` (the no-op rule); LIBERO's HDF5 demos; LeRobot's
+v2 dataset layout (GR00T's auxiliary data); paper sec. 3.2.2 "Data Banks", "Training Protocols" (K = 200,
+b_C = 32); docs/design.md.
 
 Shape legend: B batch, N transitions, T steps of one demo, A action dims (7 one arm, 14 two),
 H W image size, S model image size.
@@ -42,17 +45,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from toy_world import (  # re-exported: the toy world is part of data.py's API (CONTRACT)
-    ACTION_DIM, DEMO_GRIP_FLIP, DEMO_NOISE, N_INIT_STATES, TOY_AUX, TOY_DEMOS_PER_TASK, TOY_IMAGE_SIZE, TOY_SUITES,
-    TOY_WORLD_VERSION,
-    ToyEnv, ToyExpert, aux_tasks, max_steps, run_expert, sample_state, task_seed, toy_benchmark)
+import loading
+import toy_world
 
-__all__ = [  # the public API (CONTRACT.md), toy world names included
+__all__ = [  # the public API (the toy world's names live in toy_world)
     "DataError", "GRIPPER_DIMS", "compute_statistics", "normalize_actions", "unnormalize_actions", "gripper_to_model",
     "noop_keep_mask", "dataset_statistics", "preprocess_images", "write_libero_hdf5", "make_toy_demos", "Sample",
     "Episode", "LiberoSuite", "LeRobotDataset", "instruction_from_file_name", "open_toy_datasets", "close_files",
-    "DatasetView", "split_demos", "check_disjoint", "Batch", "TargetBank", "ContextBank", "TOY_IMAGE_SIZE",
-    "TOY_SUITES", "TOY_AUX", "TOY_WORLD_VERSION", "N_INIT_STATES", "ToyExpert", "aux_tasks", "max_steps", "toy_benchmark"]
+    "DatasetView", "split_demos", "check_disjoint", "Batch", "TargetBank", "ContextBank"]
 
 
 class DataError(ValueError):
@@ -60,9 +60,9 @@ class DataError(ValueError):
 
 
 # ----------------------------------------------------------------------------------------------------
-# 1. Statistics, normalisation, gripper convention, no-ops (REFERENCE s.1, s.5)
+# 1. Statistics, normalisation, gripper convention, no-ops (OpenVLA's data_utils.py, regenerate_libero_dataset.py)
 
-GRIPPER_DIMS = {7: (6,), 14: (6, 13)}  # gripper entries of one- and two-arm actions (CONTRACT)
+GRIPPER_DIMS = {7: (6,), 14: (6, 13)}  # gripper entries of one- and two-arm actions
 NORM_EPS = 1e-8  # BOUNDS_Q99: 2 * (x - q01) / (q99 - q01 + 1e-8) - 1
 QUANTILES = (0.01, 0.99)  # q01 / q99: numpy quantile over all transitions (linear interpolation)
 NOOP_THRESHOLD = 1e-4  # OpenVLA's regenerate_libero_dataset.py: norm(a[:-1]) < 1e-4 is "no motion"
@@ -354,7 +354,7 @@ def write_libero_hdf5(path, demos: list, problem_info: dict | None = None, env_a
 
 def _toy_demo(record: dict) -> dict:
     """A recorded expert episode -> LIBERO's demo arrays (obs before each action, aligned with it)."""
-    frames, n_arms = record["obs"], len(record["actions"][0]) // ACTION_DIM
+    frames, n_arms = record["obs"], len(record["actions"][0]) // toy_world.ACTION_DIM
 
     def per_arm(key):  # (T, n_arms * width): both arms side by side, as in the 14-D action
         return np.stack([np.concatenate([o[f"robot{k}_{key}"] for k in range(n_arms)]) for o in frames])
@@ -373,35 +373,36 @@ def _toy_demo(record: dict) -> dict:
             "rewards": rewards, "dones": rewards.copy()}
 
 
-def make_toy_demos(out_dir, n_per_task: int = TOY_DEMOS_PER_TASK, aux: bool = True, progress: bool = True) -> None:
+def make_toy_demos(out_dir, n_per_task: int = toy_world.TOY_DEMOS_PER_TASK, aux: bool = True, progress: bool = True) -> None:
     """Expert demos of every toy task as LIBERO-layout HDF5: out_dir/<suite>/<task>_demo.hdf5 and
     out_dir/toy_aux/<task>_demo.hdf5. Demo layouts are fresh random ones (seeded per task), not the 50
     evaluation initial states, as in LIBERO."""
     from tqdm import tqdm
 
-    suites = TOY_SUITES + ((TOY_AUX,) if aux else ())
-    tasks = [task for suite in suites for task in toy_benchmark(suite).tasks]
+    suites = toy_world.TOY_SUITES + ((toy_world.TOY_AUX,) if aux else ())
+    tasks = [task for suite in suites for task in toy_world.toy_benchmark(suite).tasks]
     bar = tqdm(total=len(tasks) * n_per_task, desc="toy demos", unit="demo", disable=not progress)
     for task in tasks:
-        env, expert = ToyEnv(task, TOY_IMAGE_SIZE), ToyExpert(DEMO_NOISE, task_seed(task, "expert"), DEMO_GRIP_FLIP)
-        rng = np.random.default_rng(task_seed(task, "demo"))
+        env = toy_world.ToyEnv(task, toy_world.TOY_IMAGE_SIZE)
+        expert = toy_world.ToyExpert(toy_world.DEMO_NOISE, toy_world.task_seed(task, "expert"), toy_world.DEMO_GRIP_FLIP)
+        rng = np.random.default_rng(toy_world.task_seed(task, "demo"))
         demos = []
         for _ in range(n_per_task):
-            obs = env.set_init_state(sample_state(task, rng))
-            record = run_expert(env, expert, max_steps(task.suite), obs=obs)
+            obs = env.set_init_state(toy_world.sample_state(task, rng))
+            record = toy_world.run_expert(env, expert, toy_world.max_steps(task.suite), obs=obs)
             if not record["success"]:
-                raise RuntimeError(f"{task.name}: the expert failed within {max_steps(task.suite)} steps")
+                raise RuntimeError(f"{task.name}: the expert failed within {toy_world.max_steps(task.suite)} steps")
             demos.append(_toy_demo(record))
             bar.update()
         folder = Path(out_dir) / task.suite
         folder.mkdir(parents=True, exist_ok=True)
         env_args = {"type": 1, "env_name": TOY_ENV_NAME, "problem_name": task.name, "bddl_file": task.bddl_file,
-                    "env_kwargs": {"camera_heights": TOY_IMAGE_SIZE, "camera_widths": TOY_IMAGE_SIZE}}
+                    "env_kwargs": {"camera_heights": toy_world.TOY_IMAGE_SIZE, "camera_widths": toy_world.TOY_IMAGE_SIZE}}
         problem_info = {"problem_name": task.name, "domain_name": "toy_world", "language_instruction": task.language}
         write_libero_hdf5(folder / f"{task.name}_demo.hdf5", demos, problem_info, env_args,
                           f"{task.problem_folder}/{task.bddl_file}")
     bar.close()
-    (Path(out_dir) / "VERSION").write_text(f"{TOY_WORLD_VERSION}\n")  # last: a half-made folder has none
+    (Path(out_dir) / "VERSION").write_text(f"{toy_world.TOY_WORLD_VERSION}\n")  # last: a half-made folder has none
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -612,11 +613,11 @@ class LiberoSuite(EpisodeDataset):
 def open_toy_datasets(root, aux_setting: str = "none", filter_noops: bool = False) -> tuple:
     """({suite: LiberoSuite} for the four toy suites, {aux task: LiberoSuite}) from make_toy_demos' folder."""
     root = Path(root)
-    missing = [s for s in TOY_SUITES if not (root / s).is_dir()]
+    missing = [s for s in toy_world.TOY_SUITES if not (root / s).is_dir()]
     if missing:
         raise DataError(f"{root}: no {', '.join(missing)} (run python data.py --make-toy {root})")
-    suites = {s: LiberoSuite(root / s, filter_noops=filter_noops) for s in TOY_SUITES}
-    aux = {t: LiberoSuite(root / TOY_AUX / f"{t}_demo.hdf5") for t in aux_tasks(aux_setting)}
+    suites = {s: LiberoSuite(root / s, filter_noops=filter_noops) for s in toy_world.TOY_SUITES}
+    aux = {t: LiberoSuite(root / toy_world.TOY_AUX / f"{t}_demo.hdf5") for t in toy_world.aux_tasks(aux_setting)}
     return suites, aux
 
 
@@ -705,7 +706,7 @@ class LeRobotDataset(EpisodeDataset):
     def _jsonl(path: Path) -> list:
         if not path.is_file():
             raise DataError(f"{path.parent.parent}: missing meta/{path.name} (expected a LeRobot v2.0 dataset)")
-        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        return loading.read_jsonl(path, DataError)
 
     @staticmethod
     def _action_slices(root: Path, modality: dict, arms) -> list:  # -> [(column, start, end)] per arm entry
@@ -987,8 +988,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--make-toy", metavar="DIR", help="write toy demos (LIBERO HDF5) under DIR")
-    p.add_argument("--demos-per-task", type=int, default=TOY_DEMOS_PER_TASK,
-                   help=f"demos per toy task (default {TOY_DEMOS_PER_TASK}; LIBERO has 50)")
+    p.add_argument("--demos-per-task", type=int, default=toy_world.TOY_DEMOS_PER_TASK,
+                   help=f"demos per toy task (default {toy_world.TOY_DEMOS_PER_TASK}; LIBERO has 50)")
     p.add_argument("--no-aux", action="store_true", help="skip the auxiliary tasks")
     p.add_argument("--stats", nargs="+", metavar="DIR", help="print dataset statistics (JSON) of LIBERO suites")
     p.add_argument("--filter-noops", action="store_true", help="with --stats: drop no-op actions first")

@@ -1,4 +1,4 @@
-"""Checkpoint files: a streaming safetensors reader, strict key tables, atomic writes, the OpenVLA layout.
+"""Checkpoint files: a streaming safetensors reader, strict key tables, crash-safe directories, hub ids.
 
 What lives here (metavla.py calls it; it holds no model code):
   1. reading and writing safetensors (single file or shards + `model.safetensors.index.json`), reading
@@ -6,11 +6,9 @@ What lives here (metavla.py calls it; it holds no model code):
      about 15 GB of RAM and no more (a memory map would add the mapped shard on top);
   2. `load_into`: build a model on the meta device, then fill every parameter from the files through an
      explicit key table: each checkpoint key is consumed or skipped *by name*; a key that is unexpected,
-     missing or of the wrong shape is an error naming it (STYLE.md, principle 5);
+     missing or of the wrong shape is an error naming it;
   3. crash-safe checkpoint directories (write beside, then a swap of renames that a crash at any point
      leaves recoverable) and `hf:` hub ids;
-  4. the OpenVLA HF directory (`openvla/openvla-7b` and its LIBERO fine-tunes, REFERENCE s.3): config
-     mapping, the timm-id table and the key table.
 
 Key tables are lists of (checkpoint key template, our parameter name template or None). In templates
 `{}` stands for a block/layer index and a trailing `*` matches any suffix; None means "skipped on
@@ -25,7 +23,6 @@ import re
 import shutil
 import struct
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -52,6 +49,19 @@ def read_json(path: Path) -> dict:
         raise CheckpointError(f"{path}: missing") from None
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+
+
+def read_jsonl(path: Path, error=None) -> list:
+    """A JSON-lines file (metrics, results, LeRobot's episode tables) -> its rows; blank lines skipped. A line
+    that is not JSON raises `error` (default CheckpointError) naming the file and the line."""
+    rows = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                raise (error or CheckpointError)(f"{path}: line {n} is not JSON (expected one JSON object per line)") from None
+    return rows
 
 
 def write_json(path: Path, obj) -> None:
@@ -371,167 +381,3 @@ def resolve_path(path) -> Path:
         raise CheckpointError(f"{p}: expected a checkpoint directory, found a file")
     looks_like_hub = re.fullmatch(HUB_ID, text) and not text.startswith(".")
     raise CheckpointError(f"{p}: no such directory" + (f" (a hub model is written hf:{text})" if looks_like_hub else ""))
-
-
-# ----------------------------------------------------------------------------------------------------
-# 4. OpenVLA HF directories (REFERENCE s.3)
-
-# timm ids used by OpenVLA -> the architecture facts that cannot be read off tensor shapes (timm's
-# `num_heads` stays 16 when only the width is changed). Widths, depth, patch size, registers and MLP size
-# are read from the checkpoint, so other sizes load too.
-TIMM_FAMILIES = {
-    "vit_large_patch14_reg4_dinov2.lvd142m": dict(heads=16, layer_scale=True, gelu="exact",
-                                                  mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225)),
-    "vit_so400m_patch14_siglip_224": dict(heads=16, layer_scale=False, gelu="exact",
-                                          mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5)),
-}
-TOWER_PREFIXES = ("vision_backbone.featurizer.", "vision_backbone.fused_featurizer.")
-VIT_BLOCK_KEYS = ["norm1.weight", "norm1.bias", "attn.qkv.weight", "attn.qkv.bias", "attn.proj.weight",
-                  "attn.proj.bias", "norm2.weight", "norm2.bias", "mlp.fc1.weight", "mlp.fc1.bias",
-                  "mlp.fc2.weight", "mlp.fc2.bias", "ls1.scale_factor", "ls2.scale_factor"]
-
-
-def _all_shapes(files) -> dict:
-    shapes = {}
-    for file in files:
-        header, _ = read_header(file)
-        shapes.update({k: tuple(v["shape"]) for k, v in header.items()})
-    return shapes
-
-
-def _tower_config(timm_id: str, prefix: str, shapes: dict, image_size: int, where):
-    import metavla
-
-    if timm_id not in TIMM_FAMILIES:
-        raise CheckpointError(f"{where}: timm_model_ids entry {timm_id!r} is unknown; known: {sorted(TIMM_FAMILIES)}")
-    fam = TIMM_FAMILIES[timm_id]
-    need = [f"{prefix}pos_embed", f"{prefix}patch_embed.proj.weight", f"{prefix}blocks.0.mlp.fc1.weight"]
-    for key in need:
-        if key not in shapes:
-            raise CheckpointError(f"{where}: missing key '{key}'")
-    _, n_patches, dim = shapes[f"{prefix}pos_embed"]
-    depth = 1 + max(int(m.group(1)) for k in shapes if (m := re.match(re.escape(prefix) + r"blocks\.(\d+)\.", k)))
-    return metavla.ViTConfig(
-        image_size=image_size, patch_size=shapes[f"{prefix}patch_embed.proj.weight"][-1], dim=dim, depth=depth,
-        heads=fam["heads"], mlp_dim=shapes[f"{prefix}blocks.0.mlp.fc1.weight"][0],
-        class_token=f"{prefix}cls_token" in shapes,
-        registers=shapes[f"{prefix}reg_token"][1] if f"{prefix}reg_token" in shapes else 0,
-        layer_scale=fam["layer_scale"], gelu=fam["gelu"], feature_layer=-2, mean=fam["mean"], std=fam["std"])
-
-
-def vit_key_table(src: str, dst: str, tower, layer_scale: str = "scale_factor") -> list:
-    """A timm ViT's keys under `src` -> our tower under `dst`. timm names LayerScale's parameter `gamma`;
-    OpenVLA's converter renamed it `scale_factor` (REFERENCE s.3), which is also our name."""
-    block = [k.replace("scale_factor", layer_scale) for k in VIT_BLOCK_KEYS]
-    table = [(f"{src}{k}", f"{dst}{k}") for k in ("cls_token", "reg_token", "pos_embed",
-                                                  "patch_embed.proj.weight", "patch_embed.proj.bias")]
-    table += [(f"{src}blocks.{n}.{k}", f"{dst}blocks.{n}.{k.replace(layer_scale, 'scale_factor')}")
-              for n in range(tower.n_blocks_used) for k in block]
-    # Features come from block `feature_layer` (OpenVLA: depth - 2, get_intermediate_layers): later blocks never run.
-    table += [(f"{src}blocks.{n}.*", None) for n in range(tower.n_blocks_used, tower.depth)]
-    table += [(f"{src}norm.*", None),  # final norm: OpenVLA reads the block output un-normed
-              (f"{src}attn_pool.*", None),  # SigLIP's pooling head: OpenVLA uses the patch tokens
-              (f"{src}fc_norm.*", None), (f"{src}head.*", None)]  # timm classifier parts, absent at num_classes=0
-    return table
-
-
-def openvla_key_table(config) -> list:
-    """OpenVLA checkpoint key -> our parameter name; None = in the file but unused by OpenVLA itself."""
-    import metavla
-
-    table = [("projector.fc{}.weight", "projector.fc{}.weight"), ("projector.fc{}.bias", "projector.fc{}.bias")]
-    for i, (prefix, tower) in enumerate(zip(TOWER_PREFIXES, config.towers)):
-        table += vit_key_table(prefix, f"towers.{i}.", tower)
-    return table + [(s, d and f"llm.{d}") for s, d in metavla.llama_key_table("language_model.")]
-
-
-# transformers' `LlamaConfig()` defaults (configuration_llama.py), which are Llama-2-7B's. transformers 4.40.1,
-# under which OpenVLA's converter wrote the released config.json files, leaves out every field equal to its
-# default: openvla-7b's text_config holds only model_type, pad_token_id, torch_dtype and vocab_size, and
-# OpenVLAConfig rebuilds the rest with `LlamaConfig(**text_config)`.
-LLAMA_CONFIG_DEFAULTS = {"hidden_size": 4096, "intermediate_size": 11008, "num_hidden_layers": 32,
-                         "num_attention_heads": 32, "rms_norm_eps": 1e-6, "rope_theta": 10000.0, "hidden_act": "silu"}
-# The heads of prismatic's Llama-2 backbones (prismatic/models/backbones/llm/llama2.py, vicuna.py: the
-# meta-llama / lmsys hub configs): the one size no tensor shape fixes. Keyed by config.json's llm_backbone_id.
-LLM_BACKBONE_HEADS = {"llama2-7b-pure": 32, "llama2-7b-chat": 32, "vicuna-v15-7b": 32,
-                      "llama2-13b-pure": 40, "llama2-13b-chat": 40, "vicuna-v15-13b": 40}
-LLM_PREFIX = "language_model.model."
-
-
-def openvla_text_config(cfg: dict, shapes: dict, where) -> dict:
-    """config.json's `text_config` with its absent fields filled, as transformers' LlamaConfig fields.
-
-    Sizes the weights fix (vocabulary, width, MLP width, depth) are read from the tensors when absent; a
-    present one must agree with them. The heads come from `llm_backbone_id`'s backbone where it names one
-    we know, else from LlamaConfig's default (32) as OpenVLAConfig would; the norm eps and RoPE base from
-    LlamaConfig's defaults. A wrong head count then fails in the key table, naming the k_proj key.
-    """
-    text = dict(cfg["text_config"])
-    for key in (f"{LLM_PREFIX}embed_tokens.weight", f"{LLM_PREFIX}layers.0.mlp.gate_proj.weight"):
-        if key not in shapes:
-            raise CheckpointError(f"{where.parent}: missing key '{key}'")
-    layers = {int(m.group(1)) for k in shapes if (m := re.match(re.escape(LLM_PREFIX) + r"layers\.(\d+)\.", k))}
-    vocab, width = shapes[f"{LLM_PREFIX}embed_tokens.weight"]
-    measured = {"vocab_size": (vocab, "embed_tokens.weight rows"), "hidden_size": (width, "embed_tokens.weight width"),
-                "intermediate_size": (shapes[f"{LLM_PREFIX}layers.0.mlp.gate_proj.weight"][0], "gate_proj.weight rows"),
-                "num_hidden_layers": (max(layers) + 1, "layers in the weights")}
-    for field_name, (value, what) in measured.items():
-        if field_name in text and text[field_name] != value:
-            raise CheckpointError(f"{where}: text_config '{field_name}' is {text[field_name]}, but the weights have "
-                                  f"{value} ({what})")
-        text[field_name] = value
-    heads = LLM_BACKBONE_HEADS.get(cfg.get("llm_backbone_id"))
-    if heads is not None and text.get("num_attention_heads", heads) != heads:
-        raise CheckpointError(f"{where}: text_config 'num_attention_heads' is {text['num_attention_heads']}, but "
-                              f"llm_backbone_id {cfg['llm_backbone_id']!r} has {heads}")
-    if heads is not None:
-        text.setdefault("num_attention_heads", heads)
-    return {**LLAMA_CONFIG_DEFAULTS, **text}
-
-
-def load_openvla(path: Path, cfg: dict, dtype, device, overrides):
-    """Build MetaVLA from an OpenVLA HF checkpoint directory (config.json, shards, tokenizer.model, ...)."""
-    import metavla
-
-    where = path / "config.json"
-    for key in ("timm_model_ids", "text_config"):
-        if key not in cfg:
-            raise CheckpointError(f"{where}: missing '{key}' (expected an OpenVLA or MetaVLA config.json)")
-    files = checkpoint_files(path)
-    shapes = _all_shapes(files)
-    image_size = (cfg.get("image_sizes") or [224])[0]
-    ids = cfg["timm_model_ids"] if cfg.get("use_fused_vision_backbone", True) else cfg["timm_model_ids"][:1]
-    towers = tuple(_tower_config(tid, prefix, shapes, image_size, where) for tid, prefix in zip(ids, TOWER_PREFIXES))
-    pre = path / "preprocessor_config.json"
-    if pre.exists():
-        # The HF processor normalises with `tvf_normalize_params`: the converter ran under bf16, so DINO's
-        # constants are bf16-rounded there (0.484375, ...), while `means` / `stds` keep the exact values.
-        p = read_json(pre)
-        norms = p.get("tvf_normalize_params") or [{"mean": m, "std": s} for m, s in zip(p["means"], p["stds"])]
-        towers = tuple(replace(t, mean=tuple(n["mean"]), std=tuple(n["std"])) for t, n in zip(towers, norms))
-    text = openvla_text_config(cfg, shapes, where)
-    try:
-        llm = metavla.llama_config_from_hf(text, where)
-    except CheckpointError:
-        raise
-    except ValueError as e:  # LlamaConfig's own checks, e.g. a head count that does not divide the width
-        raise CheckpointError(f"{where}: text_config: {e}") from None
-    pad = cfg.get("pad_token_id", text.get("pad_token_id", 32000))
-    config = metavla.MetaVLAConfig(
-        towers=towers, llm=llm, tokenizer="sentencepiece",
-        base_vocab=pad,  # OpenVLA's ActionTokenizer uses tokenizer.vocab_size = 32000, where <PAD> was appended
-        bos_id=text.get("bos_token_id", 1), eos_id=text.get("eos_token_id", 2), pad_id=pad,
-        n_bins=cfg.get("n_action_bins", 256),
-        # The LIBERO fine-tunes were trained with random crops, and run_libero_eval.py acts with center_crop=True;
-        # the base model was not, and its own predict_action crops nothing. A fine-tune ships its statistics.
-        center_crop=(path / "dataset_statistics.json").exists())
-    config = replace(config, **overrides)
-    tokenizer = metavla.SentencePieceTokenizer(path / "tokenizer.model") if (path / "tokenizer.model").exists() else None
-    if tokenizer is None:
-        raise CheckpointError(f"{path / 'tokenizer.model'}: missing (OpenVLA checkpoints ship the Llama-2 SentencePiece model)")
-    model = load_into(lambda: metavla.MetaVLA(config, tokenizer), files, openvla_key_table(config),
-                      dtype or stored_dtype(files), device)
-    # A fine-tuned run's dataset_statistics.json replaces config.json's norm_stats (run_libero_eval.py).
-    stats_file = path / "dataset_statistics.json"
-    model.dataset_statistics = read_json(stats_file) if stats_file.exists() else dict(cfg.get("norm_stats") or {})
-    return model

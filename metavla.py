@@ -10,7 +10,9 @@ Read top to bottom:
   6. `MetaVLA`: vision -> projector -> [BOS, patches, prompt, actions, EOS] -> Llama -> [h ; m] -> LM head,
      with the loss and metrics of OpenVLA's fine-tuning script and batched `predict_action`
   7. checkpoints: our directory format and transformers-Llama directories through explicit key
-     tables; `loading.py` holds the streaming safetensors reader and the OpenVLA HF layout
+     tables (`loading.py` holds the streaming safetensors reader and the crash-safe directories)
+  8. the OpenVLA HF directory (`openvla/openvla-7b` and its LIBERO fine-tunes): config mapping, the timm-id
+     table and the key table, beside the Llama one
 
 What it leaves out: training (train.py), data and the image pipeline (data.py), MAR itself (anp.py),
 FlashAttention (we call `F.scaled_dot_product_attention`, which picks a fused kernel when it can).
@@ -18,13 +20,14 @@ FlashAttention (we call `F.scaled_dot_product_attention`, which picks a fused ke
 References: MetaVLA paper sec. 3.2.1 (MAR fused before the LM head); OpenVLA (Kim et al. 2024)
 `prismatic/vla/action_tokenizer.py`, `prismatic/extern/hf/modeling_prismatic.py`,
 `vla-scripts/finetune.py`; Llama-2 (Touvron et al. 2023) in transformers' `modeling_llama.py` layout;
-timm `vision_transformer.py`. Facts are collected in shared/REFERENCE.md (sections 1-4).
+timm `vision_transformer.py`. The OpenVLA facts each line relies on are named at the line.
 
 Shape legend: B batch, T tokens, S cached key slots, C width, nh heads, nkv key/value heads, hs head
 size, P patches, A action dims, V vocabulary, dm MAR vector width.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -45,7 +48,8 @@ IGNORE_INDEX = -100  # label value that cross-entropy skips (PyTorch / HF conven
 @dataclass
 class ViTConfig:
     """One vision tower. `feature_layer` is the block whose output we return (negative counts from the
-    end): OpenVLA takes the second-to-last block (-2), without the final norm (REFERENCE s.3)."""
+    end): OpenVLA takes the second-to-last block (-2), without the final norm (OpenVLA's
+    `featurizer.get_intermediate_layers(n={len(blocks) - 2})`, prismatic/models/backbones/vision/dinosiglip_vit.py)."""
 
     image_size: int = 224
     patch_size: int = 14
@@ -164,10 +168,9 @@ class MetaVLAConfig:
 
         Text: byte-level by default (no tokenizer file; the unit tests' models). `text_vocab` = the size of a
         small SentencePiece model instead (the tiny run's, trained on its instructions by `train.py`): a toy
-        prompt is 11 pieces rather than about 90 bytes. At 25 pieces (before the template's fixed parts became
-        one piece each) a training step was already 2.4x cheaper (the toy suites, recipe sft, batch 32, frozen
-        tower, 2 CPU cores: 85 ms against 208 ms). The 256 action ids
-        follow the text ids, as the byte tokenizer's do, so no text piece is overwritten; one more id pads.
+        prompt is 11 pieces rather than about 90 bytes, and a training step costs less in proportion
+        (docs/tiny_run.md). The 256 action ids follow the text ids, as the byte tokenizer's do, so no text piece
+        is overwritten; one more id pads.
         """
         # 64 px toy images in 16 px patches: 16 patches keep a training step near 0.2 s on one CPU core.
         tower = ViTConfig(image_size=64, patch_size=16, dim=128, depth=2, heads=4, mlp_dim=512,
@@ -178,14 +181,14 @@ class MetaVLAConfig:
         else:  # Llama-2's special ids (train_sentencepiece)
             text = dict(tokenizer="sentencepiece", base_vocab=text_vocab + 256, bos_id=1, eos_id=2, pad_id=text_vocab + 256)
         rows = -(-(text["base_vocab"] + 1) // 64) * 64  # embedding rows padded to a multiple of 64, as OpenVLA pads
-        # 8 heads of 16 rather than 4 of 32: a slightly lower L1 in a 500-step toy_goal probe (0.20 vs 0.23), one seed.
+        # 8 heads of 16 rather than 4 of 32: the lower L1 of the two at toy scale (docs/tiny_run.md).
         llm = LlamaConfig(vocab_size=rows, hidden=128, layers=3, heads=8, kv_heads=4, intermediate=256, rms_eps=1e-5)
         base = dict(towers=(tower,), llm=llm, **text, center_crop=True, mar_hidden=64, mar_latent=32, mar_heads=4)
         return cls(**{**base, **overrides})
 
     @classmethod
     def openvla_7b(cls, **overrides) -> MetaVLAConfig:
-        """openvla/openvla-7b ("prism-dinosiglip-224px+7b"), REFERENCE s.3."""
+        """openvla/openvla-7b ("prism-dinosiglip-224px+7b"), as its config.json and modeling_prismatic.py."""
         dino = ViTConfig(dim=1024, depth=24, heads=16, mlp_dim=4096, class_token=True, registers=4,
                          layer_scale=True, mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225))
         siglip = ViTConfig(dim=1152, depth=27, heads=16, mlp_dim=4304, class_token=False,
@@ -265,11 +268,11 @@ def train_sentencepiece(lines, vocab_size: int, symbols=()) -> bytes:
     return buf.getvalue()
 
 
-PROMPT = "In: What action should the robot take to {}?\nOut:"  # OpenVLA's prompt (REFERENCE s.2)
+PROMPT = "In: What action should the robot take to {}?\nOut:"  # OpenVLA's prompt (PurePromptBuilder, prismatic/models/backbones/llm/prompting)
 
 
 def prompt_ids(tokenizer, instruction: str, template: str = PROMPT) -> list[int]:
-    """[BOS] + "In: What action should the robot take to {instruction}?\\nOut: " as ids (REFERENCE s.2).
+    """[BOS] + "In: What action should the robot take to {instruction}?\\nOut: " as ids (OpenVLA's predict_action, modeling_prismatic.py).
 
     OpenVLA trains on the text "...\\nOut: " + action tokens; SentencePiece turns that trailing space into
     the lone-space token 29871 in front of the action ids. At inference OpenVLA's prompt ends at "Out:"
@@ -338,7 +341,7 @@ class ViTAttention(nn.Module):
     def forward(self, x):  # (B, N, C)
         B, N, C = x.shape
         q, k, v = self.qkv(x).view(B, N, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)  # 3 x (B, nh, N, hs)
-        y = F.scaled_dot_product_attention(q, k, v)  # scale hs ** -0.5, as timm
+        y = F.scaled_dot_product_attention(q, k, v)  # softmax(q k^T / sqrt(hs)) v, as timm
         return self.proj(y.transpose(1, 2).reshape(B, N, C))
 
 
@@ -490,7 +493,8 @@ class LlamaAttention(nn.Module):
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
         if cache is not None:
             k, v = cache.update(self.layer, k, v)  # (B, nkv, S, hs)
-        # Grouped-query attention: each group of nh / nkv query heads shares one key/value head.
+        # softmax(q k^T / sqrt(hs) + causal and padding mask) v; grouped-query attention: each group of nh / nkv
+        # query heads shares one key/value head.
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=self.c.kv_heads != self.c.heads)
         return self.o_proj(y.transpose(1, 2).reshape(B, T, C))
 
@@ -720,7 +724,7 @@ class MetaVLA(nn.Module):
         self.mar = anp.MAR(c.llm.hidden, y_dim=c.mar_y_width, hidden=c.mar_hidden, latent_dim=c.mar_latent,
                            n_heads=c.mar_heads, stochastic=c.mar_stochastic)
         # The widened LM head [W | W_m] applied to [h ; m]: W_m starts at zero, so at step 0 MetaVLA
-        # computes exactly its backbone's logits (DESIGN.md, "One training step", 6).
+        # computes exactly its backbone's logits (docs/design.md, "MAR's head").
         self.mar_head = nn.Linear(self.mar.out_dim, c.llm.vocab_size, bias=False)
         nn.init.zeros_(self.mar_head.weight)
 
@@ -734,7 +738,7 @@ class MetaVLA(nn.Module):
         v the bin's centre in [-1, 1], u_j, u'_j fixed random orthonormal directions (C,). A hidden state
         h = a row(v*) then scores bin b with a scale^2 sum_j cos(w_j (v_b - v*)): highest at the bin of v*,
         lower the farther a bin lies from it. With random rows, a decoder must learn from data alone that
-        bin 130 lies between bins 129 and 131, for each of the 256 bins; it learnt slowly (README, issue 5).
+        bin 130 lies between bins 129 and 131, for each of the 256 bins; it learnt slowly (docs/design.md, "Action embeddings").
         """
         at, C = self.action_tokenizer, self.config.llm.hidden
         generator = torch.Generator().manual_seed(seed)
@@ -794,7 +798,7 @@ class MetaVLA(nn.Module):
     def tokenize(self, instructions, actions=None, action_mask=None, template: str = PROMPT, plans=None):
         """Prompts (+ normalised actions, + EOS) -> input_ids, attention_mask, labels (B, T), right-padded.
 
-        Labels cover exactly the action tokens and EOS (REFERENCE s.2); `action_mask` (B, A) marks the
+        Labels cover exactly the action tokens and EOS (OpenVLA prismatic/vla/datasets/datasets.py, RLDSBatchTransform); `action_mask` (B, A) marks the
         real dimensions of zero-padded actions (a 7-DoF sample in a batch that also holds 14-DoF ones).
         With `config.plan_tokens` = n, the plan's token ids `plans` (B, n) come first: [plan, action, EOS].
         """
@@ -831,7 +835,7 @@ class MetaVLA(nn.Module):
 
     def patch_features(self, pixel_values):
         """The towers' patch features side by side: (B, 3 * towers, S, S) -> (B, P, sum Dv)."""
-        per_tower = pixel_values.split(3, dim=1)  # 6 channels for the fused backbone, DINO first (REFERENCE s.3)
+        per_tower = pixel_values.split(3, dim=1)  # 6 channels for the fused backbone, DINO first (OpenVLA's DinoSigLIPViTBackbone)
         return torch.cat([tower(px) for tower, px in zip(self.towers, per_tower)], dim=-1)
 
     def embed(self, pixel_values, input_ids):
@@ -865,11 +869,11 @@ class MetaVLA(nn.Module):
         input_ids, attention_mask, _ = self.tokenize(instructions)
         mask = self.expand_mask(attention_mask, 1)
         h = self.llm.hidden(self.embed(self.preprocess(images), input_ids), mask)
-        return h[torch.arange(len(h), device=h.device), mask.sum(1) - 1]
+        return hidden_at(h, mask.sum(1) - 1)
 
     def set_context(self, x_C, y_C, y_mask):
         """Install the context memory: x_C (Nc, C) backbone features, y_C (Nc, mar_y_width) normalised
-        actions zero-padded, y_mask (Nc, mar_y_width) bool. Computed without gradient (DESIGN.md, MAR)."""
+        actions zero-padded, y_mask (Nc, mar_y_width) bool. Computed without gradient (docs/design.md, "The context memory")."""
         w = self.llm.lm_head.weight
         self.context = (x_C.detach().to(w.device, w.dtype), y_C.detach().to(w.device, w.dtype), y_mask.to(w.device).bool())
         self._memory = None
@@ -889,13 +893,13 @@ class MetaVLA(nn.Module):
         mask = self.expand_mask(attention_mask, 1)
         h = self.llm.hidden(self.embed(pixel_values, input_ids), mask)  # (B, 1 + P + T - 1, C)
         full_labels = None if labels is None else self.expand_mask(labels, IGNORE_INDEX)
-        # x_T: the hidden state at the position that predicts the first action token (DESIGN.md, step 5):
+        # x_T: the hidden state at the position that predicts the first action token (docs/design.md, "The context memory"):
         # one before the first label, or the last real token when there are no labels (inference).
         if full_labels is not None:
             query = (full_labels != IGNORE_INDEX).long().argmax(1) - 1
         else:
             query = mask.sum(1) - 1
-        x_T = h[torch.arange(B, device=h.device), query]  # (B, C)
+        x_T = hidden_at(h, query)  # (B, C)
         kl = None
         if mar_vector is None and self.mar is not None:
             y_T, y_T_mask = (self.label_actions(full_labels) if full_labels is not None else (None, None))
@@ -966,7 +970,7 @@ class MetaVLA(nn.Module):
         cache = KVCache()
         h = self.llm.hidden(self.embed(self.preprocess(images), input_ids), mask, cache)  # (B, T', C)
         last = mask.sum(1) - 1
-        x_T = h[torch.arange(len(h), device=h.device), last]  # (B, C)
+        x_T = hidden_at(h, last)  # (B, C)
         bias = self.mar_head(self.mar_vector(x_T)[0]) if self.mar is not None else 0.0  # (B, V), once per action
         logits = self.llm.lm_head(x_T) + bias
         tokens = []
@@ -1030,7 +1034,7 @@ class MetaVLA(nn.Module):
         config_json = loading.read_json(path / "config.json")
         if "metavla" in config_json:
             return cls._from_metavla_dir(path, config_json["metavla"], dtype, device, overrides)
-        return loading.load_openvla(path, config_json, dtype, device, overrides)
+        return load_openvla(path, config_json, dtype, device, overrides)
 
     @classmethod
     def _from_metavla_dir(cls, path: Path, cfg: dict, dtype, device, overrides):
@@ -1047,6 +1051,11 @@ class MetaVLA(nn.Module):
             t = loading.load_tensors(memory, ("x_C", "y_C", "y_mask"))
             model.set_context(t["x_C"], t["y_C"], t["y_mask"])
         return model
+
+
+def hidden_at(h, positions):
+    """h (B, T, C) at one position per sample, positions (B,) -> (B, C): x_T, or a context pair's x_C."""
+    return h[torch.arange(len(h), device=h.device), positions]
 
 
 def plan_positions(labels, n_plan: int):
@@ -1088,10 +1097,168 @@ def labelled_metrics(rows, target, action_tokenizer: ActionTokenizer, n_plan: in
 
 
 def unnormalize(actions, stats) -> np.ndarray:
-    """BOUNDS_Q99 inverse (REFERENCE s.1), via data.py where normalisation lives."""
+    """BOUNDS_Q99 inverse (OpenVLA's predict_action), via data.py where normalisation lives."""
     import data
 
     return data.unnormalize_actions(actions, stats)
+
+
+# ----------------------------------------------------------------------------------------------------
+# 8. OpenVLA HF directories (openvla-7b's configuration_prismatic.py and modeling_prismatic.py)
+
+# timm ids used by OpenVLA -> the architecture facts that cannot be read off tensor shapes (timm's
+# `num_heads` stays 16 when only the width is changed). Widths, depth, patch size, registers and MLP size
+# are read from the checkpoint, so other sizes load too.
+TIMM_FAMILIES = {
+    "vit_large_patch14_reg4_dinov2.lvd142m": dict(heads=16, layer_scale=True, gelu="exact",
+                                                  mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225)),
+    "vit_so400m_patch14_siglip_224": dict(heads=16, layer_scale=False, gelu="exact",
+                                          mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5)),
+}
+TOWER_PREFIXES = ("vision_backbone.featurizer.", "vision_backbone.fused_featurizer.")
+VIT_BLOCK_KEYS = ["norm1.weight", "norm1.bias", "attn.qkv.weight", "attn.qkv.bias", "attn.proj.weight",
+                  "attn.proj.bias", "norm2.weight", "norm2.bias", "mlp.fc1.weight", "mlp.fc1.bias",
+                  "mlp.fc2.weight", "mlp.fc2.bias", "ls1.scale_factor", "ls2.scale_factor"]
+
+
+def _all_shapes(files) -> dict:
+    shapes = {}
+    for file in files:
+        header, _ = loading.read_header(file)
+        shapes.update({k: tuple(v["shape"]) for k, v in header.items()})
+    return shapes
+
+
+def _tower_config(timm_id: str, prefix: str, shapes: dict, image_size: int, where):
+    if timm_id not in TIMM_FAMILIES:
+        raise loading.CheckpointError(f"{where}: timm_model_ids entry {timm_id!r} is unknown; known: {sorted(TIMM_FAMILIES)}")
+    fam = TIMM_FAMILIES[timm_id]
+    need = [f"{prefix}pos_embed", f"{prefix}patch_embed.proj.weight", f"{prefix}blocks.0.mlp.fc1.weight"]
+    for key in need:
+        if key not in shapes:
+            raise loading.CheckpointError(f"{where}: missing key '{key}'")
+    _, n_patches, dim = shapes[f"{prefix}pos_embed"]
+    depth = 1 + max(int(m.group(1)) for k in shapes if (m := re.match(re.escape(prefix) + r"blocks\.(\d+)\.", k)))
+    return ViTConfig(
+        image_size=image_size, patch_size=shapes[f"{prefix}patch_embed.proj.weight"][-1], dim=dim, depth=depth,
+        heads=fam["heads"], mlp_dim=shapes[f"{prefix}blocks.0.mlp.fc1.weight"][0],
+        class_token=f"{prefix}cls_token" in shapes,
+        registers=shapes[f"{prefix}reg_token"][1] if f"{prefix}reg_token" in shapes else 0,
+        layer_scale=fam["layer_scale"], gelu=fam["gelu"], feature_layer=-2, mean=fam["mean"], std=fam["std"])
+
+
+def vit_key_table(src: str, dst: str, tower, layer_scale: str = "scale_factor") -> list:
+    """A timm ViT's keys under `src` -> our tower under `dst`. timm names LayerScale's parameter `gamma`;
+    OpenVLA's converter renamed it `scale_factor` (vla-scripts/extern/convert_openvla_weights_to_hf.py), which is also our name."""
+    block = [k.replace("scale_factor", layer_scale) for k in VIT_BLOCK_KEYS]
+    table = [(f"{src}{k}", f"{dst}{k}") for k in ("cls_token", "reg_token", "pos_embed",
+                                                  "patch_embed.proj.weight", "patch_embed.proj.bias")]
+    table += [(f"{src}blocks.{n}.{k}", f"{dst}blocks.{n}.{k.replace(layer_scale, 'scale_factor')}")
+              for n in range(tower.n_blocks_used) for k in block]
+    # Features come from block `feature_layer` (OpenVLA: depth - 2, get_intermediate_layers): later blocks never run.
+    table += [(f"{src}blocks.{n}.*", None) for n in range(tower.n_blocks_used, tower.depth)]
+    table += [(f"{src}norm.*", None),  # final norm: OpenVLA reads the block output un-normed
+              (f"{src}attn_pool.*", None),  # SigLIP's pooling head: OpenVLA uses the patch tokens
+              (f"{src}fc_norm.*", None), (f"{src}head.*", None)]  # timm classifier parts, absent at num_classes=0
+    return table
+
+
+def openvla_key_table(config) -> list:
+    """OpenVLA checkpoint key -> our parameter name; None = in the file but unused by OpenVLA itself."""
+    table = [("projector.fc{}.weight", "projector.fc{}.weight"), ("projector.fc{}.bias", "projector.fc{}.bias")]
+    for i, (prefix, tower) in enumerate(zip(TOWER_PREFIXES, config.towers)):
+        table += vit_key_table(prefix, f"towers.{i}.", tower)
+    return table + [(s, d and f"llm.{d}") for s, d in llama_key_table("language_model.")]
+
+
+# transformers' `LlamaConfig()` defaults (configuration_llama.py), which are Llama-2-7B's. transformers 4.40.1,
+# under which OpenVLA's converter wrote the released config.json files, leaves out every field equal to its
+# default: openvla-7b's text_config holds only model_type, pad_token_id, torch_dtype and vocab_size, and
+# OpenVLAConfig rebuilds the rest with `LlamaConfig(**text_config)`.
+LLAMA_CONFIG_DEFAULTS = {"hidden_size": 4096, "intermediate_size": 11008, "num_hidden_layers": 32,
+                         "num_attention_heads": 32, "rms_norm_eps": 1e-6, "rope_theta": 10000.0, "hidden_act": "silu"}
+# The heads of prismatic's Llama-2 backbones (prismatic/models/backbones/llm/llama2.py, vicuna.py: the
+# meta-llama / lmsys hub configs): the one size no tensor shape fixes. Keyed by config.json's llm_backbone_id.
+LLM_BACKBONE_HEADS = {"llama2-7b-pure": 32, "llama2-7b-chat": 32, "vicuna-v15-7b": 32,
+                      "llama2-13b-pure": 40, "llama2-13b-chat": 40, "vicuna-v15-13b": 40}
+LLM_PREFIX = "language_model.model."
+
+
+def openvla_text_config(cfg: dict, shapes: dict, where) -> dict:
+    """config.json's `text_config` with its absent fields filled, as transformers' LlamaConfig fields.
+
+    Sizes the weights fix (vocabulary, width, MLP width, depth) are read from the tensors when absent; a
+    present one must agree with them. The heads come from `llm_backbone_id`'s backbone where it names one
+    we know, else from LlamaConfig's default (32) as OpenVLAConfig would; the norm eps and RoPE base from
+    LlamaConfig's defaults. A wrong head count then fails in the key table, naming the k_proj key.
+    """
+    text = dict(cfg["text_config"])
+    for key in (f"{LLM_PREFIX}embed_tokens.weight", f"{LLM_PREFIX}layers.0.mlp.gate_proj.weight"):
+        if key not in shapes:
+            raise loading.CheckpointError(f"{where.parent}: missing key '{key}'")
+    layers = {int(m.group(1)) for k in shapes if (m := re.match(re.escape(LLM_PREFIX) + r"layers\.(\d+)\.", k))}
+    vocab, width = shapes[f"{LLM_PREFIX}embed_tokens.weight"]
+    measured = {"vocab_size": (vocab, "embed_tokens.weight rows"), "hidden_size": (width, "embed_tokens.weight width"),
+                "intermediate_size": (shapes[f"{LLM_PREFIX}layers.0.mlp.gate_proj.weight"][0], "gate_proj.weight rows"),
+                "num_hidden_layers": (max(layers) + 1, "layers in the weights")}
+    for field_name, (value, what) in measured.items():
+        if field_name in text and text[field_name] != value:
+            raise loading.CheckpointError(f"{where}: text_config '{field_name}' is {text[field_name]}, but the weights have "
+                                  f"{value} ({what})")
+        text[field_name] = value
+    heads = LLM_BACKBONE_HEADS.get(cfg.get("llm_backbone_id"))
+    if heads is not None and text.get("num_attention_heads", heads) != heads:
+        raise loading.CheckpointError(f"{where}: text_config 'num_attention_heads' is {text['num_attention_heads']}, but "
+                              f"llm_backbone_id {cfg['llm_backbone_id']!r} has {heads}")
+    if heads is not None:
+        text.setdefault("num_attention_heads", heads)
+    return {**LLAMA_CONFIG_DEFAULTS, **text}
+
+
+def load_openvla(path: Path, cfg: dict, dtype, device, overrides):
+    """Build MetaVLA from an OpenVLA HF checkpoint directory (config.json, shards, tokenizer.model, ...)."""
+    where = path / "config.json"
+    for key in ("timm_model_ids", "text_config"):
+        if key not in cfg:
+            raise loading.CheckpointError(f"{where}: missing '{key}' (expected an OpenVLA or MetaVLA config.json)")
+    files = loading.checkpoint_files(path)
+    shapes = _all_shapes(files)
+    image_size = (cfg.get("image_sizes") or [224])[0]
+    ids = cfg["timm_model_ids"] if cfg.get("use_fused_vision_backbone", True) else cfg["timm_model_ids"][:1]
+    towers = tuple(_tower_config(tid, prefix, shapes, image_size, where) for tid, prefix in zip(ids, TOWER_PREFIXES))
+    pre = path / "preprocessor_config.json"
+    if pre.exists():
+        # The HF processor normalises with `tvf_normalize_params`: the converter ran under bf16, so DINO's
+        # constants are bf16-rounded there (0.484375, ...), while `means` / `stds` keep the exact values.
+        p = loading.read_json(pre)
+        norms = p.get("tvf_normalize_params") or [{"mean": m, "std": s} for m, s in zip(p["means"], p["stds"])]
+        towers = tuple(replace(t, mean=tuple(n["mean"]), std=tuple(n["std"])) for t, n in zip(towers, norms))
+    text = openvla_text_config(cfg, shapes, where)
+    try:
+        llm = llama_config_from_hf(text, where)
+    except loading.CheckpointError:
+        raise
+    except ValueError as e:  # LlamaConfig's own checks, e.g. a head count that does not divide the width
+        raise loading.CheckpointError(f"{where}: text_config: {e}") from None
+    pad = cfg.get("pad_token_id", text.get("pad_token_id", 32000))
+    config = MetaVLAConfig(
+        towers=towers, llm=llm, tokenizer="sentencepiece",
+        base_vocab=pad,  # OpenVLA's ActionTokenizer uses tokenizer.vocab_size = 32000, where <PAD> was appended
+        bos_id=text.get("bos_token_id", 1), eos_id=text.get("eos_token_id", 2), pad_id=pad,
+        n_bins=cfg.get("n_action_bins", 256),
+        # The LIBERO fine-tunes were trained with random crops, and run_libero_eval.py acts with center_crop=True;
+        # the base model was not, and its own predict_action crops nothing. A fine-tune ships its statistics.
+        center_crop=(path / "dataset_statistics.json").exists())
+    config = replace(config, **overrides)
+    tokenizer = SentencePieceTokenizer(path / "tokenizer.model") if (path / "tokenizer.model").exists() else None
+    if tokenizer is None:
+        raise loading.CheckpointError(f"{path / 'tokenizer.model'}: missing (OpenVLA checkpoints ship the Llama-2 SentencePiece model)")
+    model = loading.load_into(lambda: MetaVLA(config, tokenizer), files, openvla_key_table(config),
+                      dtype or loading.stored_dtype(files), device)
+    # A fine-tuned run's dataset_statistics.json replaces config.json's norm_stats (run_libero_eval.py).
+    stats_file = path / "dataset_statistics.json"
+    model.dataset_statistics = loading.read_json(stats_file) if stats_file.exists() else dict(cfg.get("norm_stats") or {})
+    return model
 
 
 def torch_device(name: str | None) -> torch.device:

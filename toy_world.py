@@ -31,8 +31,8 @@ identical bowls ("the left bowl" / "the right bowl"); an object task names one o
 goal tasks share one fixed layout. Success also fails when the other bowl or a distractor lies on the
 destination (a departure from LIBERO's predicates), so moving every candidate does not pay.
 
-References: REFERENCE.md s.5 (LIBERO benchmark API, OffScreenRenderEnv, observation keys, action
-meaning and scale, 50 initial states), DESIGN.md "The toy world", the paper's table "Context Task
+References: LIBERO's `libero/libero/benchmark` and `envs` (benchmark API, OffScreenRenderEnv, observation
+keys, action meaning and scale, 50 initial states), docs/design.md "The toy world", the paper's table "Context Task
 Details" (GR00T task names the auxiliary tasks are named after).
 
 Coordinates: table units, x to the right, y away from the camera (up in the upright image), both in
@@ -49,7 +49,7 @@ import numpy as np
 # ----------------------------------------------------------------------------------------------------
 # 1. Constants
 
-TOY_IMAGE_SIZE = 64  # default render size; the tiny model consumes 64 px images (CONTRACT)
+TOY_IMAGE_SIZE = 64  # default render size; the tiny model consumes 64 px images
 TOY_SUITES = ("toy_spatial", "toy_object", "toy_goal", "toy_long")
 TOY_AUX = "toy_aux"  # the auxiliary tasks as one pseudo-suite (make_toy_demos writes them to toy_aux/)
 # Written next to the demos (VERSION) and checked before cached demos are reused; bumped whenever the demos
@@ -57,12 +57,11 @@ TOY_AUX = "toy_aux"  # the auxiliary tasks as one pseudo-suite (make_toy_demos w
 # 4: 100 demos per task.
 TOY_WORLD_VERSION = 4
 # Demos per task: twice LIBERO's 50. With 50 the tiny policy's plan missed the target in twice as many held-out
-# demo frames as trained ones (it learns layouts by heart). Probes of the tiny run's setting, 50 -> 100 demos:
-# 76 -> 101 of 200 episodes with --seed 7, 90 -> 78 with --seed 8 (README). The first 50 are the same as before.
+# demo frames as trained ones: it learnt layouts by heart (docs/tiny_run.md). The first 50 are the same as before.
 TOY_DEMOS_PER_TASK = 100
-N_INIT_STATES = 50  # LIBERO ships 50 initial states per task (REFERENCE s.5)
-ACTION_DIM = 7  # [dx, dy, dz, dax, day, daz, grip] per arm, LIBERO's OSC_POSE delta layout (REFERENCE s.5)
-GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0  # LIBERO's gripper convention on disk and in env actions (REFERENCE s.1)
+N_INIT_STATES = 50  # LIBERO ships 50 initial states per task (libero/libero/init_files)
+ACTION_DIM = 7  # [dx, dy, dz, dax, day, daz, grip] per arm, LIBERO's OSC_POSE delta layout (robosuite)
+GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0  # LIBERO's gripper convention on disk and in env actions (OpenVLA robot_utils.py)
 MAX_STEP = 0.04  # table units moved per step at |action| = 1 (the role of LIBERO's 0.05 m per step)
 ARM_LIMITS = (0.02, 0.98)  # the gripper stays on the table
 GRASP_RADIUS = 0.06  # closing within this distance of an object's centre grasps it (about 4 px at 64 px)
@@ -78,18 +77,17 @@ EXPERT_GAIN = 0.5
 # every place tolerance. Demos follow DART (Laskey et al. 2017, "DART: noise injection for robust imitation
 # learning"): the recorded label is the expert's clean action, the executed one adds noise to dx, dy, so the
 # demos visit the states a learner drifts into (past a target, beside it) and show the way back.
-# Measured with a policy given the gripper's exact state instead of the frame (toy_goal, 800 steps, one seed;
-# README, "Why the tiny policy fails"): 5 of 50 episodes with version 1 (radius 0.02, noise 0.05 executed and
-# recorded), 10 with radius 0.04 alone, 20 with radius 0.04 and DART at std 0.15 or 0.3.
+# A policy given the gripper's exact state instead of the frame solved four times as many toy_goal episodes
+# with the 0.04 radius and DART as with a 0.02 radius and the noise recorded in the labels.
 EXPERT_CLOSE_RADIUS = 0.04
 DEMO_NOISE = 0.15  # std of the executed noise on dx, dy while recording demos
 # ... and the chance, per step, that the executed gripper command is the opposite one: a grasp closed too early
 # (an empty closed gripper) or an object dropped on the way. Without it the demos never show a closed empty
-# gripper, and a policy that closed too early carried on as if it held the object (measured in a trace, v2).
+# gripper, and a policy that closed too early carried on as if it held the object.
 DEMO_GRIP_FLIP = 0.05
 # dz and the rotations are exactly 0, not noise: BOUNDS_Q99 stretches any noise, however small, over the
 # whole [-1, 1] range, so noise there would make 5 of the 7 action tokens unpredictable; constant dims
-# are mapped to 0 instead (REFERENCE s.1), a token the model learns at once.
+# are mapped to 0 instead (OpenVLA action_tokenizer.py), a token the model learns at once.
 # Episode limits: about twice the expert's longest episode over the 50 initial states (measured: 36, 35,
 # 30, 63, 34 steps; means 22, 22, 20, 41, 22; the version-3 demos: at most 46, 44, 39, 75, 41).
 # tests/test_data.py checks the expert within MAX_STEPS / 1.5.
@@ -558,7 +556,7 @@ def gripper_look(world: ToyWorld, k: int) -> str:
 
 class Renderer:
     """Sprites and background of one (view, size), built once. `render` returns a new frame UPSIDE DOWN
-    (robosuite's convention, REFERENCE s.5); `upright(frame)` turns it the right way up."""
+    (robosuite's convention); `upright(frame)` turns it the right way up."""
 
     def __init__(self, view: str, size: int):
         self.view, self.size = view, size
@@ -667,7 +665,7 @@ FINGER_QPOS = {"open": (0.04, -0.04), "holding": (0.02, -0.02), "closed": (0.0, 
 
 class ToyEnv:
     """`seed`, `reset`, `set_init_state`, `step -> (obs, reward, done, info)` with done = success, `close`.
-    Images in obs are upside down, as robosuite renders them (REFERENCE s.5)."""
+    Images in obs are upside down, as robosuite renders them."""
 
     def __init__(self, task: ToyTask, image_size: int = TOY_IMAGE_SIZE):
         self.task, self.language = task, task.language

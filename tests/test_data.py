@@ -12,10 +12,12 @@ import pytest
 import torch
 
 import data
+
+import toy_world
 import toy_world as tw
 from openvla_fixture import openvla_center_crop, prismatic_processor, tf_crop_and_resize
 
-ALL_TOY = data.TOY_SUITES + (tw.TOY_AUX,)
+ALL_TOY = toy_world.TOY_SUITES + (tw.TOY_AUX,)
 
 
 @pytest.fixture(scope="module")
@@ -32,38 +34,38 @@ def toy_dir(tmp_path_factory):
 
 @pytest.mark.parametrize("suite", ALL_TOY)
 def test_expert_solves_every_task_from_every_initial_state(suite):
-    bench = data.toy_benchmark(suite)
-    limit = data.max_steps(suite)
-    assert bench.n_tasks == (10 if suite in data.TOY_SUITES else 6)
+    bench = toy_world.toy_benchmark(suite)
+    limit = toy_world.max_steps(suite)
+    assert bench.n_tasks == (10 if suite in toy_world.TOY_SUITES else 6)
     for i in range(bench.n_tasks):
         task, states = bench.get_task(i), bench.get_task_init_states(i)
-        assert states.shape[0] == data.N_INIT_STATES == len(np.unique(states, axis=0))
-        np.testing.assert_array_equal(states, data.toy_benchmark(suite).get_task_init_states(i))  # fixed
+        assert states.shape[0] == toy_world.N_INIT_STATES == len(np.unique(states, axis=0))
+        np.testing.assert_array_equal(states, toy_world.toy_benchmark(suite).get_task_init_states(i))  # fixed
         for k, state in enumerate(states):
             world = tw.ToyWorld(task)
             world.set_state(state)
             assert not world.success()
-            out = tw.run_expert(world, data.ToyExpert(seed=k), limit)  # fast path: no pixels
+            out = tw.run_expert(world, toy_world.ToyExpert(seed=k), limit)  # fast path: no pixels
             assert out["success"], (task.name, k)
             assert out["steps"] <= limit / 1.5, (task.name, k, out["steps"])  # max steps ~2x the expert
 
 
 def test_fast_path_agrees_with_the_env():
-    bench = data.toy_benchmark("toy_long")
+    bench = toy_world.toy_benchmark("toy_long")
     for i in (0, 4):
         state = bench.get_task_init_states(i)[3]
         env = bench.make_env(i)
         env.seed(0)
         env.reset()
         obs = env.set_init_state(state)
-        expert, steps, done = data.ToyExpert(seed=5), 0, False
-        while not done and steps < data.max_steps("toy_long"):
+        expert, steps, done = toy_world.ToyExpert(seed=5), 0, False
+        while not done and steps < toy_world.max_steps("toy_long"):
             obs, reward, done, info = env.step(expert.act(env).tolist())
             steps += 1
             assert done == info["success"] == env.check_success() == (reward == 1.0)
         world = tw.ToyWorld(bench.get_task(i))
         world.set_state(state)
-        fast = tw.run_expert(world, data.ToyExpert(seed=5), data.max_steps("toy_long"))
+        fast = tw.run_expert(world, toy_world.ToyExpert(seed=5), toy_world.max_steps("toy_long"))
         assert done and fast["success"] and fast["steps"] == steps
         np.testing.assert_array_equal(world.get_state(), env.get_sim_state())
 
@@ -71,7 +73,7 @@ def test_fast_path_agrees_with_the_env():
 def test_rendered_steps_show_the_state():
     """Full env.step (world + render + eye-in-hand + obs dict): each checked frame equals a fresh render of
     the state it shows, and the moving gripper changes them. (Its speed is bench.py's toy_world figure.)"""
-    bench = data.toy_benchmark("toy_long")
+    bench = toy_world.toy_benchmark("toy_long")
     env = bench.make_env(0)
     actions = np.random.default_rng(0).uniform(-1, 1, (400, 7))
     actions[:, 6] = np.where(np.arange(400) % 20 < 10, -1.0, 1.0)  # open and close now and then
@@ -81,7 +83,7 @@ def test_rendered_steps_show_the_state():
         obs, *_ = env.step(a)
         frames.append(obs["agentview_image"])
         states.append(env.get_sim_state())
-    world, renderer = tw.ToyWorld(bench.get_task(0)), tw.Renderer("front", data.TOY_IMAGE_SIZE)
+    world, renderer = tw.ToyWorld(bench.get_task(0)), tw.Renderer("front", toy_world.TOY_IMAGE_SIZE)
     for t in range(0, len(frames), 25):
         world.set_state(states[t])
         np.testing.assert_array_equal(frames[t], renderer.render(world))
@@ -90,7 +92,7 @@ def test_rendered_steps_show_the_state():
 
 
 def test_env_conventions_and_looks():
-    bench = data.toy_benchmark("toy_spatial")
+    bench = toy_world.toy_benchmark("toy_spatial")
     env = bench.make_env(0)
     env.seed(3)
     first = env.reset()
@@ -104,12 +106,12 @@ def test_env_conventions_and_looks():
     obs = env.set_init_state(bench.get_task_init_states(0)[0])
     assert set(first) >= {"agentview_image", "robot0_eye_in_hand_image", "robot0_eef_pos", "robot0_gripper_qpos"}
     img = obs["agentview_image"]
-    assert img.dtype == np.uint8 and img.shape == (data.TOY_IMAGE_SIZE,) * 2 + (3,)
+    assert img.dtype == np.uint8 and img.shape == (toy_world.TOY_IMAGE_SIZE,) * 2 + (3,)
     # Upside down: the gripper starts near the camera (y = 0.1, the bottom of the upright image), so its
     # white fingers show in the TOP rows of the stored frame.
     fingers = np.all(img == tw.GRIPPER_LOOK["open"][0], axis=-1)
     rows = np.flatnonzero(fingers.any(1))
-    assert len(rows) and rows.max() < data.TOY_IMAGE_SIZE // 3, rows
+    assert len(rows) and rows.max() < toy_world.TOY_IMAGE_SIZE // 3, rows
     looks = {}
     for look, action in (("open", -1.0), ("closed", 1.0)):
         obs, *_ = env.step([0, 0, 0, 0, 0, 0, action])
@@ -120,13 +122,13 @@ def test_env_conventions_and_looks():
         env.step([0.0] * 6)
     big = bench.make_env(0, image_size=128).set_init_state(bench.get_task_init_states(0)[0])
     assert big["agentview_image"].shape == (128, 128, 3)
-    side = data.toy_benchmark(tw.TOY_AUX)
+    side = toy_world.toy_benchmark(tw.TOY_AUX)
     side_img = side.make_env(0).set_init_state(side.get_task_init_states(0)[0])["agentview_image"]
     assert np.abs(side_img.astype(int).mean((0, 1)) - img.astype(int).mean((0, 1))).max() > 20  # another view
 
 
 def test_holding_is_visible():
-    bench = data.toy_benchmark("toy_object")
+    bench = toy_world.toy_benchmark("toy_object")
     env = bench.make_env(0)
     env.set_init_state(bench.get_task_init_states(0)[0])
     w = env.world
@@ -142,7 +144,7 @@ def test_patch_targets_name_the_patch_where_each_thing_is_drawn():
     """Stage 0's targets (train.py) against the pixels: the patch patch_targets names for each object holds the
     centre of that object's own colour in the image the model sees (the evaluation crop and resize), with the
     world's position; the gripper is in exactly one patch, with its look."""
-    bench = data.toy_benchmark("toy_object")
+    bench = toy_world.toy_benchmark("toy_object")
     frame, grid = tw.TOY_IMAGE_SIZE, 4
     box = data.crop_boxes(1, train=False)[0].tolist()  # the evaluation's centre crop
     gripper_colours = [c for look in tw.GRIPPER_LOOK.values() for c in look]
@@ -176,7 +178,7 @@ def test_patch_targets_name_the_patch_where_each_thing_is_drawn():
     env.step([0, 0, 0, 0, 0, 0, 1.0])
     present, _, look = tw.patch_targets(w, frame, grid, box)
     assert present[:, 1 + w.kinds[1]].sum() == 0 and look[present[:, 0] == 1] == [tw.LOOKS.index("holding")]
-    side = data.toy_benchmark(tw.TOY_AUX)
+    side = toy_world.toy_benchmark(tw.TOY_AUX)
     with pytest.raises(ValueError, match="front camera only"):
         tw.patch_targets(side.make_env(0).world, frame, grid, box)
 
@@ -192,14 +194,14 @@ def test_instruction_is_necessary():
     """Spatial: the two bowls look alike, so swapping their roles changes nothing in the image, and the
     actions that succeed on a scene fail on its swapped twin (moving both bowls fails too). Goal: all ten
     tasks share one layout, and reaching one goal reaches no other."""
-    bench = data.toy_benchmark("toy_spatial")
+    bench = toy_world.toy_benchmark("toy_spatial")
     for i in range(0, 10, 2):
         task, state = bench.get_task(i), bench.get_task_init_states(i)[0]
         env = bench.make_env(i)
         image = env.set_init_state(state)["agentview_image"]
         assert np.array_equal(image, env.set_init_state(_swap_bowls(state))["agentview_image"])
         env.set_init_state(state)
-        expert, actions = data.ToyExpert(seed=0), []
+        expert, actions = toy_world.ToyExpert(seed=0), []
         while not env.check_success():
             actions.append(expert.act(env))
             env.step(actions[-1])
@@ -212,30 +214,30 @@ def test_instruction_is_necessary():
         both.set_state(state)
         both.pos[0] = both.pos[1] = both.pos[2]
         assert not both.success()
-    goal = data.toy_benchmark("toy_goal")
+    goal = toy_world.toy_benchmark("toy_goal")
     objects = np.stack([goal.get_task_init_states(i) for i in range(10)])[..., 4:19].reshape(10, 50, 5, 3)
     assert np.all(objects[..., 2] == objects[0, 0, :, 2])  # the same objects in every task ...
     assert np.ptp(objects[..., :2], axis=(0, 1)).max() <= 2 * tw.GOAL_JITTER + 1e-9  # ... in the same places
     for i in range(10):
         world = tw.ToyWorld(goal.get_task(i))
         world.set_state(goal.get_task_init_states(i)[0])
-        assert tw.run_expert(world, data.ToyExpert(), data.max_steps("toy_goal"))["success"]
+        assert tw.run_expert(world, toy_world.ToyExpert(), toy_world.max_steps("toy_goal"))["success"]
         others = [j for j in range(10) if j != i and all(world.satisfied(s) for s in goal.get_task(j).subtasks)]
         assert others == [], (i, others)
-    for suite in data.TOY_SUITES:
-        texts = [t.language for t in data.toy_benchmark(suite).tasks]
+    for suite in toy_world.TOY_SUITES:
+        texts = [t.language for t in toy_world.toy_benchmark(suite).tasks]
         assert len(set(texts)) == 10 and all(len(t) < 60 and t == t.lower() for t in texts)
 
 
 def test_aux_tasks_settings():
-    names = {t.name: t for t in data.toy_benchmark(tw.TOY_AUX).tasks}
+    names = {t.name: t for t in toy_world.toy_benchmark(tw.TOY_AUX).tasks}
     counts = {"none": (0, 0), "1single+1bimanual": (1, 1), "3single": (3, 0), "5single+1bimanual": (5, 1)}
     for setting, (single, bimanual) in counts.items():
-        tasks = [names[n] for n in data.aux_tasks(setting)]
+        tasks = [names[n] for n in toy_world.aux_tasks(setting)]
         assert sum(t.n_arms == 1 and t.view == "side" for t in tasks) == single
         assert sum(t.n_arms == 2 and t.action_dim == 14 for t in tasks) == bimanual
     with pytest.raises(ValueError, match="5single"):
-        data.aux_tasks("2single")
+        toy_world.aux_tasks("2single")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -244,8 +246,8 @@ def test_aux_tasks_settings():
 
 def test_toy_demos_round_trip(toy_dir):
     for suite in ALL_TOY:
-        assert len(list((toy_dir / suite).glob("*_demo.hdf5"))) == data.toy_benchmark(suite).n_tasks
-    task = data.toy_benchmark("toy_goal").get_task(4)
+        assert len(list((toy_dir / suite).glob("*_demo.hdf5"))) == toy_world.toy_benchmark(suite).n_tasks
+    task = toy_world.toy_benchmark("toy_goal").get_task(4)
     path = toy_dir / "toy_goal" / f"{task.name}_demo.hdf5"
     with h5py.File(path, "r") as f:
         attrs = f["data"].attrs
@@ -273,19 +275,19 @@ def test_toy_demos_round_trip(toy_dir):
     assert bimanual.action_dim == 14 and set(np.unique(bimanual.actions[:, [6, 13]])) <= {0.0, 1.0}
     assert bimanual.statistics()["action"]["mask"] == [d not in (6, 13) for d in range(14)]
     suites, aux = data.open_toy_datasets(toy_dir, "1single+1bimanual")
-    assert list(suites) == list(data.TOY_SUITES) and list(aux) == data.aux_tasks("1single+1bimanual")
+    assert list(suites) == list(toy_world.TOY_SUITES) and list(aux) == toy_world.aux_tasks("1single+1bimanual")
 
 
 def test_demos_record_the_clean_action_and_execute_a_perturbed_one(toy_dir):
     """DART: each stored action is the expert's clean action in the stored state, while the next stored
     state comes from that action plus noise on dx, dy."""
-    task = data.toy_benchmark("toy_spatial").get_task(3)
+    task = toy_world.toy_benchmark("toy_spatial").get_task(3)
     with h5py.File(toy_dir / "toy_spatial" / f"{task.name}_demo.hdf5", "r") as f:
         states, actions = f["data/demo_0/states"][:], f["data/demo_0/actions"][:]
     world, moved_off = tw.ToyWorld(task), 0
     for t in range(len(actions) - 1):
         world.set_state(states[t])
-        np.testing.assert_allclose(actions[t], data.ToyExpert().act(world), atol=1e-6)
+        np.testing.assert_allclose(actions[t], toy_world.ToyExpert().act(world), atol=1e-6)
         world.step(actions[t])
         moved_off += not np.allclose(world.get_state()[:2], states[t + 1][:2], atol=1e-6)
     assert moved_off >= (len(actions) - 1) // 2, (moved_off, len(actions))
@@ -317,14 +319,14 @@ def test_expert_through_the_models_action_path_still_solves_the_tasks(toy_dir):
     import metavla as mv
 
     tokenizer = mv.ActionTokenizer(mv.ByteTokenizer.vocab_size)
-    for suite_name in data.TOY_SUITES:
+    for suite_name in toy_world.TOY_SUITES:
         stats = data.LiberoSuite(toy_dir / suite_name).statistics()["action"]
-        bench, expert = data.toy_benchmark(suite_name), data.ToyExpert()
+        bench, expert = toy_world.toy_benchmark(suite_name), toy_world.ToyExpert()
         for i in range(bench.n_tasks):
             env = bench.make_env(i)
             env.set_init_state(bench.get_task_init_states(i)[0])
             done, steps = False, 0
-            while not done and steps < data.max_steps(suite_name):
+            while not done and steps < toy_world.max_steps(suite_name):
                 label = data.normalize_actions(data.gripper_to_model(expert.act(env)[None]), stats)  # as trained on
                 decoded = data.unnormalize_actions(tokenizer.decode(tokenizer.encode(label)), stats)
                 _, _, done, _ = env.step(evaluate.gripper_to_env(decoded)[0])
@@ -453,7 +455,7 @@ def sample_images(h: int, w: int, seed: int = 0) -> np.ndarray:
     from PIL import Image
 
     noise = np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
-    bench = data.toy_benchmark("toy_spatial")
+    bench = toy_world.toy_benchmark("toy_spatial")
     scene = bench.make_env(0).set_init_state(bench.get_task_init_states(0)[0])["agentview_image"][::-1, ::-1]
     scene = np.asarray(Image.fromarray(np.ascontiguousarray(scene)).resize((w, h), Image.BICUBIC))
     return np.stack([noise, scene])
@@ -562,7 +564,7 @@ def test_split_is_deterministic_disjoint_and_per_task(toy_dir):
     target, context = data.split_demos(suite, 1 / 3, seed=0)
     assert target.demos().isdisjoint(context.demos()) and len(target.demos() | context.demos()) == 30
     assert sorted(suite.episodes[e].task for e in context.episode_ids) == sorted(t.name for t in
-                                                                                 data.toy_benchmark("toy_spatial").tasks)
+                                                                                 toy_world.toy_benchmark("toy_spatial").tasks)
     assert len(target) + len(context) == len(suite)
     again = data.split_demos(suite, 1 / 3, seed=0)[1]
     assert again.demos() == context.demos() and data.split_demos(suite, 1 / 3, seed=1)[1].demos() != context.demos()

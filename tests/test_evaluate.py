@@ -73,7 +73,7 @@ def test_jpeg_lanczos_resize_matches_reference():
 
 
 def test_gripper_to_env_binarises_and_inverts():
-    # model convention: 1 = open, 0 = close (REFERENCE s.1); LIBERO: -1 open, +1 close
+    # model convention: 1 = open, 0 = close (OpenVLA robot_utils.py); LIBERO: -1 open, +1 close
     a = np.array([[0.1, -0.2, 0.3, 0.0, 0.05, -0.5, 1.0],
                   [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
                   [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.9],

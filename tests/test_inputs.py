@@ -61,7 +61,7 @@ def test_bad_flags_are_refused_before_the_data_loads(capsys, tmp_path, flags, me
 def test_the_eval_trials_limit_is_the_toy_tasks_initial_states(capsys, tmp_path):
     """50 trials pass the check (the data is refused next); 51 do not. The closing evaluation runs the toy
     suites, and each toy task has that many initial states, the most trials evaluate.py takes."""
-    assert len(data.toy_benchmark("toy_goal").get_task_init_states(0)) == toy_world.N_INIT_STATES
+    assert len(toy_world.toy_benchmark("toy_goal").get_task_init_states(0)) == toy_world.N_INIT_STATES
     argv = ["--tiny", "--data", MISSING_DATA, "--out", str(tmp_path / "run")]
     assert f"--data {MISSING_DATA}: no such directory" in refused(capsys, argv + ["--eval-trials", str(toy_world.N_INIT_STATES)])
     assert "--eval-trials" in refused(capsys, argv + ["--eval-trials", str(toy_world.N_INIT_STATES + 1)])

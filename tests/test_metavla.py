@@ -124,7 +124,7 @@ def _timm_pair(kind):
 def test_vit_features_match_timm(kind, tmp_path):
     ref, config = _timm_pair(kind)
     loading.save_tensors(ref.state_dict(), tmp_path / "model.safetensors")
-    table = loading.vit_key_table("", "", config, layer_scale="gamma")
+    table = mv.vit_key_table("", "", config, layer_scale="gamma")
     ours = loading.load_into(lambda: mv.ViT(config), [tmp_path / "model.safetensors"], table, torch.float32, "cpu").eval()
     assert len(ours.blocks) == 3  # block 3 (the last) is skipped by name: features come from block 2
     x = torch.randn(2, 3, 28, 28)

@@ -1,4 +1,4 @@
-"""Real OpenVLA weights into our code, proven on a small checkpoint in the exact openvla-7b layout (issue 7).
+"""Real OpenVLA weights into our code, proven on a small checkpoint in the exact openvla-7b layout.
 
 `openvla_fixture.py` writes the checkpoint (real timm tower architectures, fused projector, transformers
 Llama with the 32064-token vocabulary, random bf16 weights in shards) and rebuilds OpenVLA's composition
@@ -8,7 +8,7 @@ from it with timm + transformers only. Here:
      and the reference composition's own invariants (these need no code of ours);
   2. `metavla.MetaVLA.from_pretrained` on that directory: logits equal the reference within 1e-3 (fp32
      from the same bf16 weights), greedy actions equal the reference's tokens un-normalised as
-     REFERENCE.md s.1 says, `unnorm_key` resolution as OpenVLA's LIBERO evaluation does it;
+     OpenVLA's action_tokenizer.py does, `unnorm_key` resolution as OpenVLA's LIBERO evaluation does it;
   3. strict loading: a renamed, missing, reshaped or unexpected tensor is an error naming the key.
 
 Peak memory while loading (<= 1.2 x checkpoint size) is measured in bench.py, not here.
@@ -140,7 +140,7 @@ def test_files_shards_and_index_account_for_every_tensor(ckpt, ckpt_dir):
     assert seen == index["weight_map"]  # every stored tensor listed once, in the shard that holds it
     assert index["metadata"]["total_size"] == total == ckpt["total_size"]
     assert len(seen) == ckpt["n_tensors"] == expected_tensor_count(4, 5, 2)
-    assert expected_tensor_count(24, 27, 32) == 982  # openvla-7b (REFERENCE s.3)
+    assert expected_tensor_count(24, 27, 32) == 982  # openvla-7b's model.safetensors.index.json
 
 
 def test_every_key_instantiates_one_openvla_template(ckpt_dir):
@@ -168,7 +168,7 @@ def test_config_json_preprocessor_and_statistics_fields(ckpt, ckpt_dir):
     pre = json.loads((ckpt_dir / "preprocessor_config.json").read_text())
     assert pre["input_sizes"] == [[3, 56, 56]] * 2 and pre["interpolations"] == ["bicubic"] * 2
     assert pre["means"][0] == [0.485, 0.456, 0.406] and pre["stds"][1] == [0.5, 0.5, 0.5]
-    dino_norm = pre["tvf_normalize_params"][0]  # bf16-rounded, REFERENCE s.3
+    dino_norm = pre["tvf_normalize_params"][0]  # bf16-rounded, as openvla-7b's config.json
     assert dino_norm["mean"] == [0.484375, 0.455078125, 0.40625]
     assert dino_norm["std"] == [0.228515625, 0.2236328125, 0.224609375]
     assert pre["tvf_resize_params"][0] == {"antialias": True, "interpolation": 3, "max_size": None, "size": [56, 56]}
@@ -239,7 +239,7 @@ def test_sentencepiece_model_has_llama2_ids(ckpt, ckpt_dir):
 
 def test_small_towers_have_the_real_architectures():
     """Built on the meta device, the real towers differ from ours in sizes only."""
-    real_sizes = {of.TIMM_MODEL_IDS[0]: (1024, 24, 4096), of.TIMM_MODEL_IDS[1]: (1152, 27, 4304)}  # REFERENCE s.3
+    real_sizes = {of.TIMM_MODEL_IDS[0]: (1024, 24, 4096), of.TIMM_MODEL_IDS[1]: (1152, 27, 4304)}  # openvla-7b's timm towers
     for timm_id, width, depth in ((of.TIMM_MODEL_IDS[0], 64, 4), (of.TIMM_MODEL_IDS[1], 96, 5)):
         real_width, real_depth, real_mlp = real_sizes[timm_id]
         real = of.make_tower(timm_id, image_size=224, width=real_width, depth=real_depth, device="meta")
@@ -293,7 +293,7 @@ def test_reference_actions_exercise_the_bin_arithmetic(reference_actions):
     a = of.reference_unnormalize(tokens[0], stats(of.FINETUNE_KEY))
     q01, q99 = np.array(stats(of.FINETUNE_KEY)["q01"]), np.array(stats(of.FINETUNE_KEY)["q99"])
     assert ((a[:6] >= q01[:6]) & (a[:6] <= q99[:6])).all() and -1 < a[6] < 1  # gripper stays normalised
-    # REFERENCE s.1: 31872 -> 0.0, 31999 -> -0.99608, 31744 and 31745 -> +0.99608
+    # OpenVLA action_tokenizer.py: 31872 -> 0.0, 31999 -> -0.99608, 31744 and 31745 -> +0.99608
     centre = of.reference_unnormalize([31872, 31999, 31744, 31745], {"q01": [0] * 4, "q99": [1] * 4, "mask": [False] * 4})
     np.testing.assert_allclose(centre, [0.0, -0.99608, 0.99608, 0.99608], atol=1e-5)
 

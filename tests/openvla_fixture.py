@@ -15,7 +15,7 @@ Nothing can be downloaded here, so the path from a released OpenVLA checkpoint i
     `tokenizer.model` and the tokenizer side files.
 
 `reference_forward` / `reference_generate` rebuild the OpenVLA composition from those files with timm and
-transformers only (REFERENCE.md s.2-3): both towers stop at block L-2 with no final norm, DINO's 5 prefix
+transformers only (openvla-7b's modeling_prismatic.py): both towers stop at block L-2 with no final norm, DINO's 5 prefix
 tokens are dropped, features are concatenated per patch (DINO first), projected, and fed to Llama as
 `[embed(BOS), patches, embed(rest of the prompt)]`. The tests compare `metavla.MetaVLA` against them.
 
@@ -30,7 +30,7 @@ not the SentencePiece size. Tower head counts cannot be read from weights: the s
 
 Sources (public): openvla/openvla `prismatic/extern/hf/{configuration,modeling,processing}_prismatic.py`
 and `vla-scripts/extern/convert_openvla_weights_to_hf.py`; timm `models/vision_transformer.py`;
-transformers `LlamaConfig` / `LlamaForCausalLM`; REFERENCE.md s.1-3.
+transformers `LlamaConfig` / `LlamaForCausalLM`; OpenVLA's action_tokenizer.py.
 
 Usage: `python openvla_fixture.py OUT_DIR [--seed N] [--pretrained]` writes one and prints its summary.
 
@@ -73,7 +73,7 @@ PAD_TOKEN_ID = 32000
 PAD_TO_MULTIPLE_OF = 64
 LLM_VOCAB = BASE_VOCAB + PAD_TO_MULTIPLE_OF  # 32064
 N_ACTION_BINS = 256  # OpenVLAConfig default
-ACTION_TOKEN_IDS = range(BASE_VOCAB - N_ACTION_BINS, BASE_VOCAB)  # 31744..31999 (REFERENCE s.1)
+ACTION_TOKEN_IDS = range(BASE_VOCAB - N_ACTION_BINS, BASE_VOCAB)  # 31744..31999 (OpenVLA action_tokenizer.py)
 
 # Facts about the *real* Llama-2 `tokenizer.model` (sentencepiece BPE, 32000 pieces, byte_fallback,
 # identity normaliser, add_dummy_prefix). Ours reproduces every id below except the lone "▁" piece.
@@ -88,7 +88,7 @@ TOWER_MEANS = ((0.485, 0.456, 0.406), (0.5, 0.5, 0.5))
 TOWER_STDS = ((0.229, 0.224, 0.225), (0.5, 0.5, 0.5))
 PIL_BICUBIC = 3  # torchvision pil_modes_mapping[BICUBIC], stored in tvf_resize_params["interpolation"]
 
-PROMPT = "In: What action should the robot take to {}?\nOut:"  # REFERENCE s.2, inference form
+PROMPT = "In: What action should the robot take to {}?\nOut:"  # OpenVLA's predict_action, inference form
 
 # Every tensor name of an OpenVLA HF checkpoint ({i} = block / layer index). 982 tensors for openvla-7b.
 KEY_TEMPLATES = (
@@ -143,8 +143,8 @@ def key_template(key: str) -> str | None:
     return None
 
 
-# Illustrative statistics in OpenVLA's layout (REFERENCE s.1; CONTRACT "Dataset statistics layout").
-# The libero_object q01/q99 are the released values quoted in REFERENCE s.1; the rest are made up.
+# Illustrative statistics in OpenVLA's dataset_statistics.json layout.
+# The libero_object q01/q99 are those of openvla-7b-finetuned-libero-object; the rest are made up.
 def _stats(q01, q99, mean, std, n_transitions, n_trajectories) -> dict:
     dims = len(q01)
     return {
