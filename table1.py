@@ -10,8 +10,9 @@ rows take the toy tasks that stand in for the paper's six GR00T tasks (`--aux 5s
 seen by another camera, one of another embodiment; docs/toy_world.md).
 
 - Rows of one seed share stage 0: the first row trains the vision tower, the others read it (`--vision-from`).
-- The MetaVLA rows are evaluated twice more, with MAR's context taken apart (evaluate.py `--mar off`,
-  `--context shuffled`): if MetaVLA's success comes from its context, these should fall.
+- The MetaVLA rows are evaluated three times more, with MAR's context taken apart or drawn anew (evaluate.py
+  `--mar off`, `--context shuffled`, `--context redraw`): if MetaVLA's success comes from its context, the first
+  two should fall, and the third tells how much one draw of context pairs matters.
 - Resumable: a run whose line is in results.jsonl is not run again; an interrupted one resumes from its last
   save (every SAVE_EVERY steps).
 - Writes OUT/results.jsonl (one line per run), OUT/table1.md (mean and min-max over seeds) and OUT/table1.png
@@ -27,6 +28,9 @@ import sys
 import time
 from pathlib import Path
 
+import evaluate
+import loading
+import toy_world
 import train
 
 AUX = "5single+1bimanual"  # the toy stand-in for the paper's six GR00T tasks
@@ -37,8 +41,9 @@ ROWS = {  # name: (the paper's row and its LIBERO average, train.py flags beyond
     "metavla+aux": ("MetaVLA, auxiliary tasks in the context bank (79.3)", ["--recipe", "metavla", "--aux", AUX]),
     "metavla-stochastic": ("MetaVLA-stochastic (not in table 1)", ["--recipe", "metavla-stochastic"]),
 }
-ABLATIONS = {"mar-off": ["--mar", "off"], "context-shuffled": ["--context", "shuffled"]}  # evaluate.py flags
-SUITES = ("toy_spatial", "toy_object", "toy_goal", "toy_long")
+ABLATIONS = {"mar-off": ["--mar", "off"], "context-shuffled": ["--context", "shuffled"],  # evaluate.py flags
+             "context-redraw": ["--context", "redraw"]}
+SUITES = toy_world.TOY_SUITES
 SAVE_EVERY = 500  # an interrupted run loses at most this many steps
 SEEDS = "7,8,9"
 
@@ -48,8 +53,9 @@ class TableError(ValueError):
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="Any other flag is train.py's, given to every run (e.g. --max-steps 300).")
+    p = evaluate.OneLineParser(prog="table1.py", description=__doc__.split("\n")[0],
+                               formatter_class=argparse.RawDescriptionHelpFormatter,
+                               epilog="Any other flag is train.py's, given to every run (e.g. --max-steps 300).")
     p.add_argument("--seeds", default=SEEDS, help=f"comma-separated training seeds (default {SEEDS})")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows (default all: {', '.join(ROWS)})")
     p.add_argument("--out", default="runs/table1", help="the table's directory (default runs/table1)")
@@ -107,8 +113,29 @@ def read_results(path: Path) -> dict:
     """{(row, seed): line} of the finished runs."""
     if not path.exists():
         return {}
-    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    lines = loading.read_jsonl(path, TableError)
     return {(r["row"], r["seed"]): r for r in lines}
+
+
+def add_ablations(line: dict, where: Path) -> bool:
+    """The ablations a MetaVLA run's line lacks, evaluated on its checkpoint as its closing evaluation was (the
+    same trials); -> whether any was added."""
+    if line["recipe"] == "sft" or not line.get("per_suite"):
+        return False
+    trials = loading.read_json(where / "train_config.json")["eval_trials"]
+    missing = {ab: flags for ab, flags in ABLATIONS.items() if ab not in line.setdefault("ablations", {})}
+    for ab, flags in missing.items():
+        print(f"table1: {line['row']}, seed {line['seed']}: evaluated with {' '.join(flags)}", file=sys.stderr)
+        line["ablations"][ab] = train.closed_loop(Path(line["checkpoint"]), sorted(line["per_suite"]), trials,
+                                                  train.mv.torch_device(None), where / f"eval_{ab}.jsonl", flags)
+    return bool(missing)
+
+
+def write_results(path: Path, done: dict) -> None:
+    """results.jsonl, rewritten beside and renamed: a crash leaves the old file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(json.dumps(line) + "\n" for line in done.values()))
+    tmp.replace(path)
 
 
 def run_table(args, train_flags) -> list:
@@ -124,6 +151,9 @@ def run_table(args, train_flags) -> list:
             trained_tower = where / train.VISION_TOWER
             if (name, seed) in done:
                 tower = tower or (trained_tower if trained_tower.exists() else None)
+                line = done[(name, seed)]
+                if add_ablations(line, where):  # an evaluation that was cut off, or one added since
+                    write_results(results_path, done)
                 continue
             print(f"table1: {name}, seed {seed} ({len(done) + 1} of {total})", file=sys.stderr)
             t0 = time.time()
@@ -133,16 +163,10 @@ def run_table(args, train_flags) -> list:
                     "steps": summary["steps"], "train_seconds": summary["seconds"], "checkpoint": summary["checkpoint"],
                     "vision_from": summary.get("vision_from"), "success_rate": summary.get("success_rate"),
                     "per_suite": summary.get("per_suite")}
-            if summary["recipe"] != "sft" and summary.get("per_suite"):
-                trials = json.loads((where / "train_config.json").read_text())["eval_trials"]
-                line["ablations"] = {
-                    ab: train.closed_loop(Path(summary["checkpoint"]), sorted(summary["per_suite"]), trials,
-                                          train.mv.torch_device(None), where / f"eval_{ab}.jsonl", flags)
-                    for ab, flags in ABLATIONS.items()}
+            add_ablations(line, where)
             line["wall_seconds"] = round(time.time() - t0, 1)
-            with open(results_path, "a") as f:
-                f.write(json.dumps(line) + "\n")
             done[(name, seed)] = line
+            write_results(results_path, done)
     return [done[(n, s)] for n in args.rows for s in args.seeds]
 
 
@@ -186,29 +210,49 @@ def markdown(lines: list) -> str:
 
 
 def chart(lines: list, png: Path) -> None:
+    """Left: each row's success per suite (bars the mean over seeds, dots the seeds). Right: the MetaVLA rows'
+    overall success as trained and with the context taken apart."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = table_rows(lines)
+    rows = dict.fromkeys(line["row"] for line in lines)
     keys = ["overall", *SUITES]
-    fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(keys), 4.2))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(15, 5.2), gridspec_kw={"width_ratios": [3, 2]})
     width = 0.8 / len(rows)
-    for i, (label, columns) in enumerate(rows):
+    for i, name in enumerate(rows):
+        mine = [line for line in lines if line["row"] == name]
+        per = {k: [100 * (m["success_rate"] if k == "overall" else m["per_suite"][k]) for m in mine] for k in keys}
         xs = [k + (i - (len(rows) - 1) / 2) * width for k in range(len(keys))]
-        means = [100 * statistics.mean(columns[k]) if columns[k] else 0.0 for k in keys]
-        ax.bar(xs, means, width * 0.95, label=label, alpha=0.8)
-        for x, key in zip(xs, keys):
-            ax.scatter([x] * len(columns[key]), [100 * v for v in columns[key]], s=9, color="black", zorder=3)
-    ax.set_xticks(range(len(keys)), keys)
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    ax.set_title("Table 1 at toy scale: bars the mean over seeds, dots the seeds")
+        left.bar(xs, [sum(per[k]) / len(per[k]) for k in keys], width * 0.95, label=ROWS[name][0], color=f"C{i}")
+        for x, k in zip(xs, keys):
+            left.scatter([x] * len(per[k]), per[k], s=10, color="black", zorder=3)
+    left.set_xticks(range(len(keys)), keys)
+    left.set_ylabel("success rate (%)")
+    left.set_ylim(0, 105)
+    left.grid(axis="y", alpha=0.3)
+    left.legend(fontsize=8, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.09))
+    left.set_title("Each row over seeds: bars the mean, dots the seeds")
+    variants = ["trained", *ABLATIONS]
+    meta = [n for n in rows if n != "sft" and not n.startswith("sft")]
+    width = 0.8 / len(variants)
+    for j, variant in enumerate(variants):
+        xs = [i + (j - (len(variants) - 1) / 2) * width for i in range(len(meta))]
+        for x, name in zip(xs, meta):
+            runs = [line for line in lines if line["row"] == name]
+            vals = [100 * (r["success_rate"] if variant == "trained" else r.get("ablations", {}).get(variant, {}).get(
+                "success_rate", float("nan"))) for r in runs]
+            right.bar(x, sum(vals) / len(vals), width * 0.95, color=f"C{5 + j}", label=variant if x == xs[0] else None)
+            right.scatter([x] * len(vals), vals, s=10, color="black", zorder=3)
+    right.set_xticks(range(len(meta)), [ROWS[n][0].split(" (")[0].replace(", auxiliary tasks in the context bank", " + aux")
+                                        for n in meta], fontsize=8)
+    right.set_ylim(0, 70)
+    right.grid(axis="y", alpha=0.3)
+    right.legend(fontsize=8, title="evaluated", ncol=2, loc="upper right")
+    right.set_title("MetaVLA rows, overall: the context taken apart")
     fig.tight_layout()
-    fig.savefig(png, dpi=120)
+    fig.savefig(png, dpi=110)
     plt.close(fig)
 
 

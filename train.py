@@ -4,7 +4,7 @@
     python train.py --tiny --recipe sft --aux 3single     # a baseline row of table 1, in miniature
     torchrun --nproc_per_node=8 train.py --init DIR --data DIR --lora-rank 32 ...   # the paper's run
 
-One step (DESIGN.md, "One training step"):
+One step (docs/design.md, "One training step"):
   1. every K steps the ContextBank draws b_C demonstrations from *each* context task; the current backbone
      (no gradient) turns them into context pairs (x_C, y_C) and MAR's memory is rebuilt from them;
   2. the TargetBank yields a batch from all target suites at once (one model for every suite);
@@ -25,7 +25,7 @@ asks where to go before the VLA steps instead. The step computes the LM head onl
 (`MetaVLA.forward(all_logits=False)`), and the tiny run's closed loop steps a suite's episodes together.
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
-Checkpoints are the directory of DESIGN.md, swapped into place so that a crash at any point leaves one
+Checkpoints are the directory of docs/design.md ("Checkpoints"), swapped into place so that a crash at any point leaves one
 (loading.atomic_directory); `--resume` restores optimiser, step, RNG and bank state, so a resumed CPU run ends
 with exactly the weights of an uninterrupted one. A run never writes over another: a non-empty --out needs
 --resume or --overwrite. Bad input (flags, data, checkpoints) is refused in one line before anything trains,
@@ -44,7 +44,7 @@ import random
 import shutil
 import sys
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import NamedTuple
 
@@ -96,7 +96,7 @@ class TrainConfig:
     ground_steps: int = 0  # stage 1, toy world only: the decoder answers "where should the gripper go?" (0 = none)
     plan_tokens: int = 0  # toy world only: before each action the decoder names its plan, PLAN_LAYOUTS[n] (5: gripper
     # x, y, the kind of object it heads for, that object's x, y); 0 = the action alone, as OpenVLA
-    filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (REFERENCE s.5)
+    filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (OpenVLA regenerate_libero_dataset.py)
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
     log_every: int = 10
@@ -141,7 +141,7 @@ class TrainConfig:
             raise ValueError(f"--cooldown must be a share of the steps in [0, 1], got {self.cooldown}")
         if not 0.0 < self.context_fraction < 1.0:
             raise ValueError(f"--context-fraction must be in (0, 1), got {self.context_fraction}")
-        data.aux_tasks(self.aux)  # raises on an unknown --aux setting
+        toy_world.aux_tasks(self.aux)  # raises on an unknown --aux setting
         if self.aux_data and self.aux != "none":  # both name the auxiliary tasks: silently dropping one would surprise
             raise ValueError(f"--aux {self.aux} and --aux-data {self.aux_data}: give one (--aux picks toy auxiliary "
                              "tasks, --aux-data takes every dataset in a directory)")
@@ -190,13 +190,8 @@ def input_checks():
 # Command line: flags generated from the dataclass fields
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line naming the flag, no usage block
-        self.exit(2, f"train.py: error: {message} (see python train.py --help)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = evaluate.OneLineParser(prog="train.py", description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tiny", action="store_true", help="the laptop run: toy world, tiny model, CPU-sized defaults")
     p.add_argument("--resume", default="", help="continue the run in this output directory")
     p.add_argument("--overwrite", action="store_true",
@@ -207,28 +202,71 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice); 1 helps on a busy machine")
     for f in fields(TrainConfig):
-        _add_flag(p, f.name, f.type, f.default)
+        _add_flag(p, f.name, f.type, f.default, TINY_DEFAULTS.get(f.name))
     model_fields = {f.name: f for f in fields(mv.MetaVLAConfig)}
-    for name in MODEL_FLAGS:
+    for name in MODEL_FLAGS:  # default: the architecture's (--tiny's or --init's)
         _add_flag(p, name, model_fields[name].type, None)
     return p
 
 
-FLAG_HELP = {  # the flags whose default alone does not say what they take
-    "init": "start from this checkpoint directory (ours, or OpenVLA's HF layout), or hf:org/name to download it "
-            "from the Hugging Face hub (only the hf: prefix downloads)",
-    "out": "the run's directory: new or empty (--resume continues the run in it, --overwrite replaces it)",
-}
+def flag_help() -> dict:
+    """One line per flag of TrainConfig and MODEL_FLAGS: what it does, and its choices where it has them."""
+    return {
+        "recipe": f"what is trained: {', '.join(RECIPES)} (sft: the backbone alone; metavla: + deterministic MAR; "
+                  "metavla-stochastic: + the latent path)",
+        "aux": f"toy auxiliary tasks: {', '.join(toy_world.AUX_SETTINGS)} (SFT: extra targets; MetaVLA: context only)",
+        "each": f"one target suite alone, the paper's EACH ablation, e.g. {toy_world.TOY_SUITES[0]} (\"\" = all)",
+        "data": "a directory of LIBERO-layout suites, one sub-directory of *_demo.hdf5 per suite",
+        "aux_data": "real auxiliary tasks: every LeRobot v2 folder and *_demo.hdf5 in this directory (not with --aux)",
+        "init": "start from this checkpoint directory (ours, or OpenVLA's HF layout), or hf:org/name to download it "
+                "from the Hugging Face hub (only the hf: prefix downloads)",
+        "out": "the run's directory: new or empty (--resume continues the run in it, --overwrite replaces it)",
+        "max_steps": "VLA training steps (paper: 75K)",
+        "batch_size": "samples per step and device (paper: 16 x 8 GPUs)",
+        "lr": "AdamW learning rate, constant unless --cooldown (paper and OpenVLA: 5e-4)",
+        "cooldown": "the share of each loop's last steps over which the lr falls linearly to 0 (0 = constant)",
+        "weight_decay": "AdamW weight decay",
+        "lora_rank": "LoRA rank on the backbone's linear layers, which then stay frozen (0 = train every weight; paper: 32)",
+        "lora_alpha": "LoRA alpha (0 = OpenVLA's min(rank, 16))",
+        "lora_dropout": "dropout on LoRA's input",
+        "K": "refresh the context memory every K steps (paper: 200)",
+        "b_C": "samples drawn from each context task at a refresh (paper: 32)",
+        "context_fraction": "share of each target suite's demos held out as its context split",
+        "full_data": "SFT only: imitate every target demo, not the target split that MetaVLA imitates",
+        "target_sampling": f"{' or '.join(data.TARGET_SAMPLING)} alike in a batch (\"\" = tasks for SFT with "
+                           "auxiliary targets, frames otherwise)",
+        "image_aug": "random 0.9-area crop and colour jitter during training (OpenVLA's LIBERO fine-tunes)",
+        "vision_steps": "stage 0 (toy world only): steps pre-training the tower on the demos' states (0 = none)",
+        "vision_batch_size": "stage 0's batch size",
+        "vision_from": "read stage 0's tower from an earlier run's vision_tower.safetensors instead of training it",
+        "freeze_vision": "keep the vision towers fixed while the VLA trains",
+        "ground_steps": "stage 1 (toy world only): steps of 'where should the gripper go?' questions (0 = none)",
+        "plan_tokens": "toy world only: tokens of a plan named before each action: 0 (none), "
+                       + ", ".join(f"{n} ({what})" for n, what in PLAN_LAYOUTS.items()),
+        "filter_noops": "drop OpenVLA's no-op actions while reading the target suites",
+        "seed": "seed of the weights, the banks, the splits and the augmentation",
+        "save_every": "save a resumable checkpoint every N steps (0 = only at the end)",
+        "log_every": "steps per metrics.jsonl row and progress-bar update",
+        "eval_trials": f"after training, closed-loop trials per task of the toy suites (0 = none, at most "
+                       f"{toy_world.N_INIT_STATES})",
+        "merge_lora": "write LoRA-merged weights into the final checkpoint",
+        "mar_hidden": "MAR's width (paper: 2048)",
+        "mar_latent": "the stochastic path's latent size dz (paper: 2048)",
+        "mar_heads": "MAR's attention heads",
+        "center_crop": "take the 0.9-area centre crop at evaluation (the model's setting for its checkpoint)",
+    }
 
 
-def _add_flag(p, name, type_name, default):
+def _add_flag(p, name, type_name, default, tiny_default=None):
     flag = "--" + name.replace("_", "-")
-    help = f"{FLAG_HELP[name]} " if name in FLAG_HELP else ""
+    defaults = "default: the model's" if name in MODEL_FLAGS else (
+        f"default {default!r}" + ("" if tiny_default is None else f"; with --tiny {tiny_default!r}"))
+    help = f"{flag_help()[name]} ({defaults})"
     if type_name in ("bool", bool):
-        p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=f"{help}(default {default})")
+        p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help)
     else:
         kind = {"int": int, "float": float, "str": str}[type_name if isinstance(type_name, str) else type_name.__name__]
-        p.add_argument(flag, type=kind, default=None, help=f"{help}(default {default})")
+        p.add_argument(flag, type=kind, default=None, help=help)
 
 
 # 3 specials + 256 bytes + 30 kind names and HERE_PIECE (section "Plans") + the prompt templates' fixed parts
@@ -240,10 +278,8 @@ TINY_TEXT_VOCAB = 512
 # before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same. The lr cools down to 0
 # over the last quarter of each stage: OpenVLA keeps its lr constant, but the tiny run stops far from converged
 # (3000 x 32 samples: 1.01 passes over its 94,810 target frames), and the cooldown lowers the loss it stops at.
-# The step counts are the ten minutes' (README, "Ten minutes"), with a margin for this dev machine's slow hours,
-# whose cores ran up to a third slower: 1000 stage-0 steps place things within 1.17 px, where 2000 at a constant
-# lr left 1.62 px; 3500 VLA steps took 9 min 19 s in all on 2 cores at a middling hour, 3000 took 7 min 15 s and
-# 7 min 34 s. The run: 106 of 200 episodes; probes (one thread, seeds 7, 8): 97 and 83, and 92 and 99 at 3500.
+# The step counts fit the run in about ten minutes on two CPU cores, with a margin; the figures that chose them
+# are in docs/tiny_run.md.
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
                      log_every=25, eval_trials=5, vision_steps=1000, freeze_vision=True, image_aug=False,
                      plan_tokens=5)
@@ -270,20 +306,20 @@ def load_suites(cfg: TrainConfig, tiny: bool):
     root = Path(cfg.data) if cfg.data else TOY_DATA_DIR
     if not cfg.data:
         if not tiny:
-            raise TrainError("no --data directory: pass --data DIR with LIBERO-layout suites (see README, "
-                             "'Reproduce the paper'), or use --tiny for the toy world")
+            raise TrainError("no --data directory: pass --data DIR with LIBERO-layout suites (see README.md, "
+                             "'Reproduce the paper on GPUs'), or use --tiny for the toy world")
         if not (root / "toy_spatial").exists():
             print(f"making the toy demos in {root}/ (once; python data.py --make-toy {root})", file=sys.stderr)
             data.make_toy_demos(root)
         # A cache from older code or an interrupted make (VERSION is written last): never train on it.
         found = (root / "VERSION").read_text().strip() if (root / "VERSION").exists() else None
-        if found != str(data.TOY_WORLD_VERSION):
+        if found != str(toy_world.TOY_WORLD_VERSION):
             what = f"toy-world version {found}" if found else "no VERSION file (older code, or an interrupted make)"
-            raise TrainError(f"{root}/: {what}, this code makes toy-world version {data.TOY_WORLD_VERSION}: "
+            raise TrainError(f"{root}/: {what}, this code makes toy-world version {toy_world.TOY_WORLD_VERSION}: "
                              f"delete the folder (a cache) or run python data.py --make-toy {root}")
     if not root.is_dir():
         raise TrainError(f"--data {root}: no such directory (expected one sub-directory of *_demo.hdf5 files per suite)")
-    suite_dirs = sorted(d for d in root.iterdir() if d.is_dir() and d.name != data.TOY_AUX and any(d.glob("*.hdf5")))
+    suite_dirs = sorted(d for d in root.iterdir() if d.is_dir() and d.name != toy_world.TOY_AUX and any(d.glob("*.hdf5")))
     if not suite_dirs:
         raise TrainError(f"--data {root}: no suite directories with *_demo.hdf5 files inside")
     suites = {d.name: data.LiberoSuite(d, filter_noops=cfg.filter_noops) for d in suite_dirs}
@@ -302,8 +338,8 @@ def load_suites(cfg: TrainConfig, tiny: bool):
         if not aux:
             raise TrainError(f"--aux-data {aux_root}: no LeRobot folders (meta/info.json) or *_demo.hdf5 files inside")
     else:
-        aux_root = root / data.TOY_AUX
-        for name in data.aux_tasks(cfg.aux):
+        aux_root = root / toy_world.TOY_AUX
+        for name in toy_world.aux_tasks(cfg.aux):
             file = aux_root / f"{name}_demo.hdf5"
             if not file.exists():
                 raise TrainError(f"--aux {cfg.aux}: no demos for auxiliary task {name!r} ({file} is missing)")
@@ -360,14 +396,13 @@ def text_tokenizer(suites: dict, aux: dict) -> mv.SentencePieceTokenizer:
     instructions and on stage 1's questions about them (GROUND_PROMPT, below), which come out as whole-word pieces;
     other text still encodes, through byte fallback.
 
-    DESIGN.md has the tiny model read bytes. That makes a toy prompt about 90 tokens, against 11 here, and a
-    training step 2.4x dearer (MetaVLAConfig.tiny): in the same minutes a run sees 2.4x fewer samples.
+    Bytes would make a toy prompt about 90 tokens, against 11 here, and each training step dearer in proportion:
+    in the same minutes a run would see fewer samples (docs/tiny_run.md has the measured steps).
 
     The text is OpenVLA's prompt, word for word; only the pieces are ours. The words around the instruction are
     the same in every prompt, so each template's two fixed parts are one piece each (`template_pieces`): the
     prompt is [BOS, "In: What action should the robot take to", instruction words, "?\nOut:", " "], 11 pieces
-    for a typical toy instruction rather than 22, and a batch's sequence 45 tokens rather than 56: a VLA step 11-15 %
-    cheaper (README, stop 18; the tower, the projector and the optimiser do not shrink)."""
+    for a typical toy instruction rather than 22, and a batch's sequence 45 tokens rather than 56."""
     instructions = {e.instruction.lower() for ds in [*suites.values(), *aux.values()] for e in ds.episodes}
     templates = (mv.PROMPT, GROUND_PROMPT)
     prompts = [template.format(text) for text in sorted(instructions) for template in templates]
@@ -413,7 +448,7 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
 
 
 def adamw(params: list, cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW at --lr (REFERENCE s.4; each loop sets its step's lr, `lr_at`) in torch's fused kernel: the
+    """AdamW at --lr (OpenVLA vla-scripts/finetune.py; each loop sets its step's lr, `lr_at`) in torch's fused kernel: the
     same update rule in one pass over all tensors, not a dozen small ops per tensor (equal up to float rounding;
     the tiny VLA step's optimiser took 7.0 ms, now 2.4 ms, 2 CPU threads)."""
     return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
@@ -458,12 +493,28 @@ def refresh_context(model: mv.MetaVLA, bank, chunk: int = 64) -> dict:
     return before
 
 
+def fresh_context(model: mv.MetaVLA, run_dir: Path, data_dir: str | None, seed: int) -> None:
+    """evaluate.py --context redraw: the memory from a draw of the run's context bank that training never made
+    (the same context split; a draw index past the run's last), so a result does not hang on one draw of pairs.
+    `data_dir`: where the run's data is now, if not where its train_config.json says."""
+    config = run_dir / "train_config.json"
+    if not config.is_file():
+        raise TrainError(f"--context redraw: {config} is missing (a train.py run's directory holds it)")
+    cfg = TrainConfig(**loading.read_json(config))
+    if data_dir is not None:
+        cfg = dataclasses.replace(cfg, data=data_dir)
+    suites, aux = load_suites(cfg, tiny=not cfg.data)
+    _, bank = make_banks(cfg, suites, aux, 0, 1)
+    bank.draws = cfg.max_steps // cfg.K + 1 + seed  # training drew 0 .. max_steps // K
+    refresh_context(model, bank)
+
+
 # ----------------------------------------------------------------------------------------------------
 # Stage 0 (toy world): pre-train the vision tower on the demos' states
 #
 # OpenVLA's towers arrive pre-trained (DINOv2, SigLIP). A tiny tower trained from scratch together with the
 # decoder collapses instead: after 600 steps on toy_goal the action loss with every image swapped for another
-# frame's equals the loss with the right images (README, "How the tiny run learns to see and to find"). The stand-in is a
+# frame's equals the loss with the right images (docs/tiny_run.md, "Seeing"). The stand-in is a
 # short supervised stage on what the toy demos store besides the frames, the world's state. Per patch: which
 # things have their centre in it, where they are in table units, and the gripper's look
 # (toy_world.patch_targets). A linear head reads them off the patch features and is dropped afterwards; with
@@ -543,8 +594,7 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
         shown = count > 0
         # "Which patch is it in?", for each thing shown: a cross-entropy over the P patches (presence logits
         # softmaxed across patches; two alike share the target). The per-patch BCE alone left most kinds' patches
-        # unfound: a rare kind is nearly as cheap "absent everywhere" as found. After 1000 steps its argmax patch
-        # was right for the white box in 8 % of frames, the gripper in 72 %; with this term in 89 and 99 % (README).
+        # unfound: a rare kind is nearly as cheap "absent everywhere" as found (docs/tiny_run.md, "Seeing").
         where = -(F.log_softmax(logits, dim=1) * present).sum(1) / count.clamp(min=1)  # (B, K)
         loss = (F.binary_cross_entropy_with_logits(logits, present) + where[shown].mean()
                 + XY_WEIGHT * err.sum() / (2 * present.sum())
@@ -571,7 +621,7 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
 # Plans (toy world): where the gripper is, what it heads for and where that is, named before each action
 #
 # After stage 0 the policy saw, but outside toy_goal (one fixed layout) it did not find the object its
-# instruction names (README, "How the tiny run learns to see and to find"). An action label says where
+# instruction names (docs/tiny_run.md, "Finding"). An action label says where
 # the target is only near it: farther away dx, dy saturate at +-1 and carry just the direction. Embodied
 # chain-of-thought training (Zawalski et al. 2024) has OpenVLA write grounded text before its action: the
 # gripper's position, the objects' boxes, the next move. Here the decoder writes, before the action tokens, the
@@ -579,9 +629,8 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: boo
 # attend to them. Positions are action bins; the kind is the word piece of its name, the same piece the
 # instruction holds (text_tokenizer makes every kind's name one piece), so the token that asks "where is the
 # red box?" of the patches is the red box's own. Each frame's plan is a label for the position itself, also far
-# from the target. Measured (README): with the plan, toy_goal went from 7 to 49 of 50 episodes in the tiny run's
-# 3000 steps; with the kind's word piece (and stage 0's "which patch?") the other three suites from 1 to 43 of 150.
-# The kind as an action bin instead did no better than no kind: the ordinal rows make neighbouring bins alike.
+# from the target. The kind as an action bin did no better than no kind: the ordinal rows make neighbouring
+# bins alike.
 
 HERE_PIECE = "<here>"  # the kind a plan names when the gripper's goal is where it already is (open first, or done)
 PLAN_LAYOUTS = {2: "target x, y", 4: "gripper x, y, target x, y", 5: "gripper x, y, kind, target x, y"}
@@ -646,8 +695,8 @@ def plan_labels(cfg: TrainConfig, suites: dict, aux: dict, model: mv.MetaVLA) ->
 # Stage 1 (toy world, models without plan tokens): the decoder learns where the gripper should go
 #
 # The plan's question asked once, before the VLA steps, from the states stored with the demos: "where should the
-# gripper go to {instruction}?", answered with expert_plans' x, y. It came before the plan tokens (README) and
-# helped less: 7 of 200 episodes in the tiny run, against 50 with the plan tokens.
+# gripper go to {instruction}?", answered with expert_plans' x, y. Its answers did not reach the policy as the plan
+# tokens' do (docs/tiny_run.md), so the tiny run uses the plan tokens instead.
 
 GROUND_PROMPT = "In: Where should the gripper go to {}?\nOut:"  # stage 1's question, in OpenVLA's prompt form
 
@@ -690,6 +739,32 @@ def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: 
     bar.close()
     return {"ground_steps": cfg.ground_steps, "ground_seconds": round(time.time() - t0, 1),
             "ground_px": round(float(np.mean(window)), 2)}
+
+
+def toy_curriculum(model: mv.MetaVLA, cfg: TrainConfig, suites: dict, rank: int) -> tuple[dict, dict | None]:
+    """What the tiny model needs before the paper's loop (docs/tiny_run.md): stage 0's tower (trained, or read
+    with --vision-from), frozen with --freeze-vision, then stage 1's grounding questions (the plan tokens' labels
+    come from `plan_labels`). -> (the stages' figures, stage 0's tower for --out, or None)."""
+    stages = {}  # their figures join the summary
+    vision_tower = None  # stage 0's tower, written into --out for --vision-from
+    if cfg.vision_from:
+        stages = {"vision_from": cfg.vision_from}
+    elif cfg.vision_steps:
+        stages = pretrain_vision(model, target_suites(cfg, suites), cfg, show=rank == 0)
+        if rank == 0:
+            print(f"stage 0: {cfg.vision_steps} vision steps in {stages['vision_seconds']:.0f} s; the tower finds the patch "
+                  f"of {stages['vision_found']:.0%} of the things shown and places the gripper within "
+                  f"{stages['vision_gripper_px']} px, objects within {stages['vision_object_px']} px (mean error per axis)",
+                  file=sys.stderr)
+        vision_tower = {k: v.detach().clone() for k, v in model.towers.state_dict().items()}
+    if cfg.freeze_vision:  # from here on (stage 1 and the VLA steps) the tower stays as stage 0 left it
+        model.towers.requires_grad_(False)
+    if cfg.ground_steps:
+        stages.update(pretrain_grounding(model, target_suites(cfg, suites), cfg, show=rank == 0))
+        if rank == 0:
+            print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder answers "
+                  f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
+    return stages, vision_tower
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -845,7 +920,7 @@ def plot_curves(metrics_path: Path, png: Path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    rows = loading.read_jsonl(metrics_path)
     if not rows:
         return
     steps = [r["step"] for r in rows]
@@ -868,7 +943,102 @@ def plot_curves(metrics_path: Path, png: Path):
 # The loop
 
 
+@dataclass
+class Run:
+    """Everything the loop needs, set up by `start_run`: the model, the banks, the optimiser and where to write."""
+
+    cfg: TrainConfig
+    meta: dict  # what the checkpoint records about the run: tiny, model overrides
+    rank: int
+    world: int
+    device: torch.device
+    suites: dict
+    model: mv.MetaVLA
+    net: nn.Module  # the model, or its DDP wrapper
+    optimizer: torch.optim.Optimizer
+    target_bank: data.TargetBank
+    context_bank: data.ContextBank | None
+    generator: torch.Generator  # image augmentation
+    plans: dict | None  # the toy plan tokens' labels per dataset (toy_curriculum), None without plan tokens
+    stages: dict  # stages 0 and 1: their figures join the summary
+    start: int
+    last_draw: dict | None
+    out: Path
+    metrics_file: object
+    window: list = field(default_factory=list)
+    t0: float = 0.0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    def plans_of(self, batch) -> np.ndarray | None:  # (B, n) the batch's plan labels
+        return None if self.plans is None else np.stack([self.plans[n][i] for n, i in zip(batch.datasets, batch.indices)])
+
+    def check_loss(self, step: int, loss: float) -> None:
+        """Before the update, so the weights stay those of the last step; every rank agrees (losses_finite)."""
+        if not losses_finite(loss, self.world, self.device):
+            whose = f"the loss is {loss}" if not math.isfinite(loss) else "another rank's loss is not finite"
+            raise TrainError(f"step {step + 1}: {whose}; training ends without saving (a lower --lr may help)")
+
+    def log(self, step: int, result, lr: float, bar) -> None:
+        """One metrics.jsonl row (means over the last --log-every steps) and the progress bar's figures."""
+        row = {"loss": result.loss.item(), "imitation_loss": result.ce.item(),
+               "action_accuracy": result.action_accuracy.item(), "l1_loss": result.l1_loss.item(), "lr": lr}
+        if result.kl is not None:
+            row["kl"] = result.kl.item()
+        if result.plan_ce is not None:
+            row["plan_loss"] = result.plan_ce.item()
+        self.window.append(row)
+        if self.is_main and ((step + 1) % self.cfg.log_every == 0 or step + 1 == self.cfg.max_steps):
+            mean = {k: float(np.mean([r[k] for r in self.window])) for k in self.window[0]}
+            self.metrics_file.write(json.dumps({"step": step + 1, **mean, "seconds": round(time.time() - self.t0, 2)}) + "\n")
+            self.metrics_file.flush()
+            bar.set_postfix(loss=f"{mean['loss']:.3f}", acc=f"{mean['action_accuracy']:.3f}", l1=f"{mean['l1_loss']:.3f}")
+            self.window = []
+
+    def save(self, step: int, merge: bool = False) -> Path | None:
+        check_weights(self.model, step)  # on every rank: non-finite weights are never written
+        if self.is_main:
+            return save_checkpoint(self.model, self.cfg, {**self.meta, "last_draw": self.last_draw,
+                                                          "training_context": self.model.context},
+                                   step, self.optimizer, self.target_bank, self.context_bank, self.generator, merge=merge)
+        return None
+
+
 def train(argv=None) -> dict:
+    """The paper's loop (sec. 3.2.3): every K steps the context bank gives MAR a new memory; every step a batch of
+    targets from the target bank, the loss of eq. (2), one AdamW step. `start_run` checks the input and builds
+    everything (data, banks, model, the toy curriculum, resume); `finish_run` saves and evaluates."""
+    from tqdm import tqdm
+
+    r = start_run(argv)
+    model, cfg = r.model, r.cfg
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=r.device.type == "cuda")
+    bar = tqdm(range(r.start, cfg.max_steps), initial=r.start, total=cfg.max_steps, disable=not r.is_main, dynamic_ncols=True)
+    r.t0 = time.time()
+    for step in bar:
+        if r.context_bank is not None and r.context_bank.due(step):
+            r.last_draw = refresh_context(model, r.context_bank)  # every K steps: new pairs (x_C, y_C), new memory
+        lr = set_lr(r.optimizer, lr_at(cfg, step))
+        batch = r.target_bank.next_batch()
+        px = model.preprocess(batch.images, train=cfg.image_aug, generator=r.generator)
+        ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask, plans=r.plans_of(batch))
+        with autocast:
+            result = r.net(px, ids, mask, labels, all_logits=False)  # loss: -eq. (2) per labelled token
+        r.check_loss(step, result.loss.item())
+        result.loss.backward()
+        r.optimizer.step()
+        r.optimizer.zero_grad(set_to_none=True)
+        r.log(step, result, lr, bar)
+        if cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.max_steps:
+            r.save(step + 1)
+    bar.close()
+    return finish_run(r)
+
+
+def start_run(argv) -> Run:
+    """The input checks, then data, banks, model, the toy curriculum, the optimiser and a resumed state."""
     rank, world, local = (int(os.environ.get(k, d)) for k, d in (("RANK", 0), ("WORLD_SIZE", 1), ("LOCAL_RANK", 0)))
     # Input first: every rank checks the flags and the data on its own before the process group exists, so that
     # bad input ends each process in one line (a rank that failed after it would leave the others to fail in the
@@ -906,15 +1076,13 @@ def train(argv=None) -> dict:
             raise TrainError(f"--vision-from {cfg.vision_from}: no such file (a run with --vision-steps writes {VISION_TOWER})")
         if cfg.init and not cfg.init.startswith(loading.HUB_PREFIX):
             loading.resolve_path(cfg.init)  # a missing --init now, not after the data has loaded
-    run = {"tiny": tiny, "model_overrides": overrides}
+    meta = {"tiny": tiny, "model_overrides": overrides}
 
     if args.threads:
         torch.set_num_threads(args.threads)
     if device.type == "cuda" and world > 1:
         torch.cuda.set_device(device)
-    torch.manual_seed(cfg.seed + rank)
-    random.seed(cfg.seed + rank)
-    np.random.seed(cfg.seed + rank)
+    evaluate.seed_everything(cfg.seed + rank)
 
     # The one wait: the toy demos, when missing, are made by rank 0 alone; the other ranks read them after the
     # barrier below. The VERSION file is written last, so its presence says the folder is complete.
@@ -945,25 +1113,12 @@ def train(argv=None) -> dict:
         plans = plan_labels(cfg, suites, aux, model)
         if cfg.vision_from and not resume:
             load_vision_tower(model, Path(cfg.vision_from))
-    stages = {}  # stages 0 and 1: their figures join the summary
-    vision_tower = None  # stage 0's tower, written into --out for --vision-from
-    if cfg.vision_from and not resume:
-        stages = {"vision_from": cfg.vision_from}
-    elif cfg.vision_steps and not resume:  # a resumed run reads the pre-trained tower from its checkpoint
-        stages = pretrain_vision(model, target_suites(cfg, suites), cfg, show=rank == 0)
-        if rank == 0:
-            print(f"stage 0: {cfg.vision_steps} vision steps in {stages['vision_seconds']:.0f} s; the tower finds the patch "
-                  f"of {stages['vision_found']:.0%} of the things shown and places the gripper within "
-                  f"{stages['vision_gripper_px']} px, objects within {stages['vision_object_px']} px (mean error per axis)",
-                  file=sys.stderr)
-        vision_tower = {k: v.detach().clone() for k, v in model.towers.state_dict().items()}
-    if cfg.freeze_vision:
-        model.towers.requires_grad_(False)
-    if cfg.ground_steps and not resume:
-        stages.update(pretrain_grounding(model, target_suites(cfg, suites), cfg, show=rank == 0))
-        if rank == 0:
-            print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder answers "
-                  f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
+    if resume:  # the checkpoint holds what the curriculum made
+        stages, vision_tower = {}, None
+        if cfg.freeze_vision:
+            model.towers.requires_grad_(False)
+    else:
+        stages, vision_tower = toy_curriculum(model, cfg, suites, rank)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = adamw(trainable, cfg)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
@@ -999,74 +1154,39 @@ def train(argv=None) -> dict:
               f"{n_trainable / 1e6:.2f}M trainable of {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M | "
               f"device {device} x {world}", file=sys.stderr)
     metrics_file = open(out / "metrics.jsonl", "a" if resume else "w") if is_main else None
+    return Run(cfg, meta, rank, world, device, suites, model, net, optimizer, target_bank, context_bank, generator,
+               plans, stages, start, last_draw, out, metrics_file)
 
-    from tqdm import tqdm
 
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
-    bar = tqdm(range(start, cfg.max_steps), initial=start, total=cfg.max_steps, disable=not is_main, dynamic_ncols=True)
-    t0, window = time.time(), []
-    for step in bar:
-        if context_bank is not None and context_bank.due(step):
-            last_draw = refresh_context(model, context_bank)  # every K steps: new context pairs, new memory
-        lr = set_lr(optimizer, lr_at(cfg, step))
-        batch = target_bank.next_batch()
-        px = model.preprocess(batch.images, train=cfg.image_aug, generator=generator)
-        plan = None if plans is None else np.stack([plans[n][i] for n, i in zip(batch.datasets, batch.indices)])  # (B, n)
-        ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask, plans=plan)
-        with autocast:
-            result = net(px, ids, mask, labels, all_logits=False)  # the LM head at labelled positions only
-        loss = result.loss.item()
-        if not losses_finite(loss, world, device):  # before the update: the weights stay those of the last step
-            whose = f"the loss is {loss}" if not math.isfinite(loss) else "another rank's loss is not finite"
-            raise TrainError(f"step {step + 1}: {whose}; training ends without saving (a lower --lr may help)")
-        result.loss.backward()
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        row = {"loss": loss, "imitation_loss": result.ce.item(),
-               "action_accuracy": result.action_accuracy.item(), "l1_loss": result.l1_loss.item(), "lr": lr}
-        if result.kl is not None:
-            row["kl"] = result.kl.item()
-        if result.plan_ce is not None:
-            row["plan_loss"] = result.plan_ce.item()
-        window.append(row)
-        if is_main and ((step + 1) % cfg.log_every == 0 or step + 1 == cfg.max_steps):
-            mean = {k: float(np.mean([r[k] for r in window])) for k in window[0]}
-            metrics_file.write(json.dumps({"step": step + 1, **mean, "seconds": round(time.time() - t0, 2)}) + "\n")
-            metrics_file.flush()
-            bar.set_postfix(loss=f"{mean['loss']:.3f}", acc=f"{mean['action_accuracy']:.3f}", l1=f"{mean['l1_loss']:.3f}")
-            window = []
-        if cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.max_steps:
-            check_weights(model, step + 1)
-            if is_main:
-                save_checkpoint(model, cfg, {**run, "last_draw": last_draw, "training_context": model.context},
-                                step + 1, optimizer, target_bank, context_bank, generator)
-    bar.close()
-    seconds = time.time() - t0
+def finish_run(r: Run) -> dict:
+    """The final checkpoint (with the context memory a policy acts with), the curves, the closing evaluation."""
+    cfg, model, context_bank, out = r.cfg, r.model, r.context_bank, r.out
+    seconds = time.time() - r.t0
     check_weights(model, cfg.max_steps)
-    training_context = model.context
-    if context_bank is not None and last_draw is not None:
-        # The memory a policy acts with: the last draw, re-encoded by the final weights (DESIGN.md, MAR).
+    training_context = model.context  # resume continues from the memory the loop last trained with
+    if context_bank is not None and r.last_draw is not None:
+        # The memory a policy acts with: the last draw, re-encoded by the final weights (docs/design.md, "The context memory").
         after = context_bank.state_dict()
-        context_bank.load_state_dict(last_draw)
+        context_bank.load_state_dict(r.last_draw)
         refresh_context(model, context_bank)
         context_bank.load_state_dict(after)
-    summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux, **stages}
-    if is_main:
-        metrics_file.close()
-        ckpt = save_checkpoint(model, cfg, {**run, "last_draw": last_draw, "training_context": training_context},
-                               cfg.max_steps, optimizer, target_bank, context_bank, generator, merge=cfg.merge_lora)
+    summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux, **r.stages}
+    if r.is_main:
+        r.metrics_file.close()
+        ckpt = save_checkpoint(model, cfg, {**r.meta, "last_draw": r.last_draw, "training_context": training_context},
+                               cfg.max_steps, r.optimizer, r.target_bank, context_bank, r.generator, merge=cfg.merge_lora)
         plot_curves(out / "metrics.jsonl", out / "curves.png")
-        last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+        last = loading.read_jsonl(out / "metrics.jsonl")[-1]
         summary.update(checkpoint=str(ckpt), **{k: round(last[k], 4) for k in ("imitation_loss", "action_accuracy", "l1_loss")})
-        print(f"trained {cfg.max_steps - start} steps in {seconds:.0f} s: accuracy {last['action_accuracy']:.3f}, "
+        print(f"trained {cfg.max_steps - r.start} steps in {seconds:.0f} s: accuracy {last['action_accuracy']:.3f}, "
               f"imitation loss {last['imitation_loss']:.3f}, L1 {last['l1_loss']:.4f}\n"
               f"checkpoint {ckpt}\ncurves {out / 'curves.png'}", file=sys.stderr)
         if cfg.eval_trials:
-            if start < cfg.max_steps:  # new weights: results an earlier run left in OUT (same flags) are not theirs
+            if r.start < cfg.max_steps:  # new weights: results an earlier run left in OUT (same flags) are not theirs
                 (out / "eval_results.jsonl").unlink(missing_ok=True)
-            summary.update(closed_loop(ckpt, sorted(target_suites(cfg, suites)), cfg.eval_trials, device,
+            summary.update(closed_loop(ckpt, sorted(target_suites(cfg, r.suites)), cfg.eval_trials, r.device,
                                        out / "eval_results.jsonl"))
-    if world > 1:
+    if r.world > 1:
         torch.distributed.destroy_process_group()
     return summary
 
@@ -1078,12 +1198,11 @@ def closed_loop(ckpt: Path, suites: list, trials: int, device, results: Path, fl
     if not toy:
         return {}
     # Toy environments are cheap: a suite's episodes all step together, one batched policy call per step (the
-    # default of 10 suits LIBERO's simulators; measured here: toy_spatial + toy_long in 21 s against 36 s).
+    # default of 10 suits LIBERO's simulators, whose steps cost far more than the policy's).
     batch = max(len(toy_world.SUITES[s]) for s in toy) * trials
     # On CPU, one worker process per thread the run had (at most one per suite), each with its share of the cores
     # (evaluate.py): decoding a batch of 50 one token at a time is mostly per-op overhead, which a second thread
-    # does not share but a second process does (the tiny run's 200 episodes on 2 cores: 22 s against 31 s in one
-    # process; the same successes).
+    # does not share but a second process does (docs/tiny_run.md has the timings; the successes are the same).
     workers = 1 if torch.device(device).type != "cpu" else min(len(toy), torch.get_num_threads())
     result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", ",".join(toy), "--trials", str(trials),
                                 "--envs-per-worker", str(batch), "--workers", str(workers),

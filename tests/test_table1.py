@@ -41,6 +41,13 @@ def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, cap
     monkeypatch.setattr(subprocess, "run", no_training)
     assert table1.main(argv) == 0  # every run is in results.jsonl: only the table is written again
     assert (out / "results.jsonl").read_text().count("\n") == 2
+    # an ablation a line lacks (cut off, or added since) is evaluated on the next call, without training
+    meta["ablations"].pop("context-redraw")
+    (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in (sft, meta)))
+    assert table1.main(argv) == 0
+    again = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert set(again[1]["ablations"]) == set(table1.ABLATIONS) and again[0] == sft
+    assert "evaluated with --context redraw" in (out / "table1.md").read_text()
 
 
 def test_an_interrupted_run_resumes_and_one_killed_before_its_first_save_starts_over(tmp_path, monkeypatch):

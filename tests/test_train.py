@@ -16,6 +16,7 @@ import pytest
 import torch
 
 import data
+import evaluate
 import loading
 import metavla as mv
 import openvla_fixture
@@ -84,10 +85,10 @@ def test_each_recipe_trains_and_acts(toy, tmp_path, recipe, aux):
     model = mv.MetaVLA.from_pretrained(ckpt)
     assert (model.mar is not None) == (recipe != "sft")
     if model.mar is not None:  # the memory travels with the checkpoint: b_C from each context task
-        n_tasks = 4 + len(data.aux_tasks(aux))
+        n_tasks = 4 + len(toy_world.aux_tasks(aux))
         assert model.context[0].shape == (2 * n_tasks, model.config.llm.hidden)
-    assert set(model.dataset_statistics) >= set(data.TOY_SUITES)
-    bench = data.toy_benchmark("toy_goal")
+    assert set(model.dataset_statistics) >= set(toy_world.TOY_SUITES)
+    bench = toy_world.toy_benchmark("toy_goal")
     env = bench.make_env(0)
     obs = env.set_init_state(bench.get_task_init_states(0)[0])
     image = obs["agentview_image"][::-1, ::-1]
@@ -368,7 +369,7 @@ def test_stale_toy_cache_is_refused(tmp_path, monkeypatch):
     with pytest.raises(train.TrainError, match="no VERSION file"):
         train.train(flags)
     (cache / "VERSION").write_text("1\n")
-    expected = f"toy-world version 1, this code makes toy-world version {data.TOY_WORLD_VERSION}"
+    expected = f"toy-world version 1, this code makes toy-world version {toy_world.TOY_WORLD_VERSION}"
     with pytest.raises(train.TrainError, match=expected):
         train.train(flags)
     assert (cache / "toy_spatial").is_dir()  # the cache is left for the user to remove
@@ -444,7 +445,7 @@ def test_grounding_answers_are_where_the_expert_heads():
     """toy_world.ToyExpert.plan, the plan's and stage 1's answer: the object to pick while the gripper is empty,
     then the destination of the object it holds (with its index), none while an empty gripper is closed; the
     expert's dx, dy point there."""
-    task = data.toy_benchmark("toy_object").get_task(0)  # put the red box (object 1) in the basket (object 0)
+    task = toy_world.toy_benchmark("toy_object").get_task(0)  # put the red box (object 1) in the basket (object 0)
     world = toy_world.ToyWorld(task)
     world.set_state(toy_world.sample_state(task, np.random.default_rng(0)))
     target, _, j = toy_world.ToyExpert.plan(world, 0)
@@ -582,8 +583,8 @@ def test_a_plan_names_the_kind_by_the_instructions_own_word_piece(toy):
 
 
 def test_real_auxiliary_data_directory_joins_the_context_bank(toy, tmp_path):
-    ckpt = run(toy, tmp_path, "--aux-data", str(toy / data.TOY_AUX), "--max-steps", "1")
-    n_aux = len(list((toy / data.TOY_AUX).glob("*_demo.hdf5")))
+    ckpt = run(toy, tmp_path, "--aux-data", str(toy / toy_world.TOY_AUX), "--max-steps", "1")
+    n_aux = len(list((toy / toy_world.TOY_AUX).glob("*_demo.hdf5")))
     assert mv.MetaVLA.from_pretrained(ckpt).context[0].shape[0] == 2 * (4 + n_aux)
 
 
@@ -598,7 +599,7 @@ def test_metavla_on_an_openvla_checkpoint_with_lora(toy, tmp_path):
     assert train.main(flags) == 0
     model = mv.MetaVLA.from_pretrained(tmp_path / "run" / "checkpoint")
     assert model.mar is not None and model.config.lora_rank == 0 and model.config.tokenizer == "sentencepiece"
-    bench = data.toy_benchmark("toy_object")
+    bench = toy_world.toy_benchmark("toy_object")
     obs = bench.make_env(0).set_init_state(bench.get_task_init_states(0)[0])
     assert model.predict_action(obs["agentview_image"][::-1, ::-1], bench.get_task(0).language, "toy_object").shape == (7,)
 
@@ -608,7 +609,7 @@ def test_closed_loop_evaluation_after_training(toy, tmp_path, capsys):
                               "--json"])
     assert code == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert set(summary["per_suite"]) == set(data.TOY_SUITES) and 0.0 <= summary["success_rate"] <= 1.0
+    assert set(summary["per_suite"]) == set(toy_world.TOY_SUITES) and 0.0 <= summary["success_rate"] <= 1.0
     results = tmp_path / "eval_results.jsonl"
     assert len(results.read_text().splitlines()) == 40  # one trial of each of 40 tasks
     # Training again into the same OUT writes new weights: the old results (here made all successes) must not
@@ -666,3 +667,25 @@ def test_vision_from_reads_stage_zeros_tower_instead_of_training_it(toy, tmp_pat
         code = train.main(FAST + ["--data", str(toy), "--out", str(tmp_path / "c"), "--vision-from", str(path)])
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert code == 2 and f"--vision-from {path}: {message}" in err and not (tmp_path / "c").exists()
+
+
+def test_evaluation_can_take_the_context_apart(toy, tmp_path, capsys):
+    """evaluate.py on a MetaVLA run: --mar off, --context shuffled and --context redraw (a draw the run never
+    made, from its own context split) each run; redraw gives new pairs of the same tasks' frames. An SFT
+    checkpoint has no context to take apart."""
+    ckpt = run(toy, tmp_path / "meta", "--max-steps", "2")
+    model = mv.MetaVLA.from_pretrained(ckpt)
+    trained = model.context
+    train.fresh_context(model, tmp_path / "meta", None, seed=7)
+    assert model.context[0].shape == trained[0].shape and not torch.equal(model.context[0], trained[0])
+    assert model.context[2].sum() == trained[2].sum()  # the same tasks, so the same action widths
+    for flags in (["--mar", "off"], ["--context", "shuffled"], ["--context", "redraw"]):
+        code = evaluate.main(["--checkpoint", str(ckpt), "--suite", "toy_goal", "--trials", "1", "--tasks", "0,1",
+                              "--results", str(tmp_path / f"{flags[1]}.jsonl"), *flags])
+        assert code == 0, capsys.readouterr().err
+    sft = run(toy, tmp_path / "sft", "--recipe", "sft", "--max-steps", "1")
+    capsys.readouterr()
+    assert evaluate.main(["--checkpoint", str(sft), "--suite", "toy_goal", "--trials", "1", "--mar", "off",
+                          "--results", str(tmp_path / "sft.jsonl")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--mar off" in err[0] and "has no MAR" in err[0]
