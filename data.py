@@ -649,7 +649,7 @@ class LeRobotDataset(EpisodeDataset):
             if key not in info:
                 raise DataError(f"{root}/meta/info.json: no {key!r} (expected LeRobot v2.0's info)")
         modality = self._json(root / "meta" / "modality.json") if (root / "meta" / "modality.json").is_file() else {}
-        tasks = {r["task_index"]: r["task"] for r in self._jsonl(root / "meta" / "tasks.jsonl")}
+        tasks = {r["task_index"]: r["task"] for r in self._json(root / "meta" / "tasks.jsonl")}
         videos = modality.get("video") or {k: {"original_key": k} for k, v in info.get("features", {}).items()
                                            if v.get("dtype") == "video"}
         if not videos:
@@ -661,7 +661,7 @@ class LeRobotDataset(EpisodeDataset):
         lang_column = lang.get("original_key", "annotation.human.action.task_description")
         self.fps, self._gripper = float(info["fps"]), gripper_range
         episodes, actions = [], []
-        for row in self._jsonl(root / "meta" / "episodes.jsonl")[:max_episodes]:
+        for row in self._json(root / "meta" / "episodes.jsonl")[:max_episodes]:
             e = int(row["episode_index"])
             chunk = e // int(info.get("chunks_size", 1000))
             parquet = root / info["data_path"].format(episode_chunk=chunk, episode_index=e)
@@ -694,19 +694,10 @@ class LeRobotDataset(EpisodeDataset):
         return tasks[int(task_ids[0])]
 
     @staticmethod
-    def _json(path: Path) -> dict:
+    def _json(path: Path):  # meta/*.json or *.jsonl -> its object or rows
         if not path.is_file():
             raise DataError(f"{path.parent.parent}: missing meta/{path.name} (expected a LeRobot v2.0 dataset)")
-        try:
-            return json.loads(path.read_text())
-        except ValueError as e:
-            raise DataError(f"{path}: not JSON ({e})") from None
-
-    @staticmethod
-    def _jsonl(path: Path) -> list:
-        if not path.is_file():
-            raise DataError(f"{path.parent.parent}: missing meta/{path.name} (expected a LeRobot v2.0 dataset)")
-        return loading.read_jsonl(path, DataError)
+        return (loading.read_jsonl if path.suffix == ".jsonl" else loading.read_json)(path, DataError)
 
     @staticmethod
     def _action_slices(root: Path, modality: dict, arms) -> list:  # -> [(column, start, end)] per arm entry

@@ -42,13 +42,15 @@ _DTYPES = {"F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF
 INDEX_FILE = "model.safetensors.index.json"
 
 
-def read_json(path: Path) -> dict:
+def read_json(path: Path, error=None) -> dict:
+    """A JSON file; a missing or broken one raises `error` (default CheckpointError) naming the file."""
+    error = error or CheckpointError
     try:
         return json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise CheckpointError(f"{path}: missing") from None
+        raise error(f"{path}: missing") from None
     except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+        raise error(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
 
 
 def read_jsonl(path: Path, error=None) -> list:

@@ -844,3 +844,20 @@ def test_command_line_error_is_one_line(tmp_path, capsys):
     assert data.main(["--stats", str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.strip().count("\n") == 0 and str(tmp_path / "empty") in err
+
+
+def test_broken_lerobot_metadata_is_one_line_naming_the_file(tmp_path):
+    """A meta/info.json that is not JSON, or a tasks.jsonl line that is not, is a DataError naming the file."""
+    slots = _slots(("eef_pos", 3), ("eef_rot", 3), ("gripper_close", 1))
+    _write_lerobot(tmp_path / "task", slots, 7)
+    info = tmp_path / "task" / "meta" / "info.json"
+    good = info.read_text()
+    info.write_text(good[:-5])
+    with pytest.raises(data.DataError, match="info.json: not valid JSON") as err:
+        data.LeRobotDataset(tmp_path / "task")
+    assert "\n" not in str(err.value)
+    info.write_text(good)
+    tasks = tmp_path / "task" / "meta" / "tasks.jsonl"
+    tasks.write_text(tasks.read_text() + '{"task_index": 9, "task": \n')
+    with pytest.raises(data.DataError, match=r"tasks.jsonl: line \d+ is not JSON"):
+        data.LeRobotDataset(tmp_path / "task")
