@@ -201,11 +201,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="", help="cpu | cuda | cuda:N (default: cuda when available)")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice); 1 helps on a busy machine")
+    helps = flag_help()
     for f in fields(TrainConfig):
-        _add_flag(p, f.name, f.type, f.default, TINY_DEFAULTS.get(f.name))
+        _add_flag(p, f.name, f.type, helps[f.name], f.default, TINY_DEFAULTS.get(f.name))
     model_fields = {f.name: f for f in fields(mv.MetaVLAConfig)}
     for name in MODEL_FLAGS:  # default: the architecture's (--tiny's or --init's)
-        _add_flag(p, name, model_fields[name].type, None)
+        _add_flag(p, name, model_fields[name].type, helps[name], None)
     return p
 
 
@@ -257,11 +258,11 @@ def flag_help() -> dict:
     }
 
 
-def _add_flag(p, name, type_name, default, tiny_default=None):
+def _add_flag(p, name, type_name, text, default, tiny_default=None):
     flag = "--" + name.replace("_", "-")
     defaults = "default: the model's" if name in MODEL_FLAGS else (
         f"default {default!r}" + ("" if tiny_default is None else f"; with --tiny {tiny_default!r}"))
-    help = f"{flag_help()[name]} ({defaults})"
+    help = f"{text} ({defaults})"
     if type_name in ("bool", bool):
         p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help)
     else:
@@ -997,13 +998,13 @@ class Run:
             bar.set_postfix(loss=f"{mean['loss']:.3f}", acc=f"{mean['action_accuracy']:.3f}", l1=f"{mean['l1_loss']:.3f}")
             self.window = []
 
-    def save(self, step: int, merge: bool = False) -> Path | None:
+    def save(self, step: int) -> None:
+        """A resumable checkpoint in the middle of the run (finish_run writes the last one)."""
         check_weights(self.model, step)  # on every rank: non-finite weights are never written
         if self.is_main:
-            return save_checkpoint(self.model, self.cfg, {**self.meta, "last_draw": self.last_draw,
-                                                          "training_context": self.model.context},
-                                   step, self.optimizer, self.target_bank, self.context_bank, self.generator, merge=merge)
-        return None
+            save_checkpoint(self.model, self.cfg, {**self.meta, "last_draw": self.last_draw,
+                                                   "training_context": self.model.context},
+                            step, self.optimizer, self.target_bank, self.context_bank, self.generator)
 
 
 def train(argv=None) -> dict:
