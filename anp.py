@@ -18,6 +18,8 @@ the symbol table; Kim et al. 2019 "Attentive Neural Processes" and DeepMind's
 Shape legend: B batch (curves, or VLA samples), N set size, Nc context pairs, Nt target points,
 C model width (hidden), nh heads, hs head size C // nh, dz latent size, x_dim / y_dim feature widths.
 """
+from __future__ import annotations
+
 import argparse
 import json
 import time
@@ -72,16 +74,34 @@ class AttentionBlock(nn.Module):
         self.proj = mlp(dim, dim, dim, 2)
 
     def forward(self, query, key, value, key_mask=None):
+        return self.attend(query, *self.project_kv(key, value), key_mask)
+
+    def _heads(self, x):  # (B, N, C) -> (B, nh, N, hs)
+        B, N, C = x.shape
+        return x.view(B, N, self.n_heads, C // self.n_heads).transpose(1, 2)
+
+    def project_kv(self, key, value):
+        """The set's side of the attention, which a fixed set (MAR's memory) computes once: (B, Nk, C) each ->
+        k, v (B, nh, Nk, hs)."""
+        return self._heads(self.k_proj(key)), self._heads(self.v_proj(value))
+
+    def attend(self, query, k, v, key_mask=None):
+        """query (B, Nq, C), projected k, v (B, nh, Nk, hs), key_mask (B, Nk) -> (B, Nq, C)."""
         B, Nq, C = query.shape
-        Nk, nh = key.shape[1], self.n_heads
-        q = self.q_proj(query).view(B, Nq, nh, C // nh).transpose(1, 2)  # (B, nh, Nq, hs)
-        k = self.k_proj(key).view(B, Nk, nh, C // nh).transpose(1, 2)  # (B, nh, Nk, hs)
-        v = self.v_proj(value).view(B, Nk, nh, C // nh).transpose(1, 2)  # (B, nh, Nk, hs)
         mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, Nk), True = attend
         # Attention(q, k, v) = softmax(q k^T / sqrt(hs)) v per head, masked keys left out of the softmax
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, nh, Nq, hs)
+        a = F.scaled_dot_product_attention(self._heads(self.q_proj(query)), k, v, attn_mask=mask)  # (B, nh, Nq, hs)
         a = a.transpose(1, 2).reshape(B, Nq, C)  # (B, Nq, C)
         return self.proj(self.norm(query + self.out_proj(a)))  # (B, Nq, C)
+
+    def weights(self, query, k, key_mask=None):
+        """The softmax of `attend`, written out: query (B, Nq, C), k (B, nh, Nk, hs) -> (B, nh, Nq, Nk), each
+        row summing to 1 over the unmasked keys (for looking at what a query reads)."""
+        q = self._heads(self.q_proj(query))  # (B, nh, Nq, hs)
+        scores = q @ k.transpose(-1, -2) / q.shape[-1] ** 0.5  # (B, nh, Nq, Nk)
+        if key_mask is not None:
+            scores = scores.masked_fill(~key_mask[:, None, None, :], float("-inf"))
+        return scores.softmax(-1)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -117,7 +137,11 @@ class DeterministicPath(nn.Module):
         """-> r_T (B, Nt, C): what the context says about each target input x_T (B, Nt, x_dim)."""
         if not self.attentive:
             return masked_mean(r_C, set_mask).unsqueeze(1).expand(-1, x_T.shape[1], -1)
-        return self.cross_attn(self.key_query_mlp(x_T), k_C, r_C, set_mask)
+        return self.query_projected(x_T, *self.cross_attn.project_kv(k_C, r_C), set_mask)
+
+    def query_projected(self, x_T, k, v, set_mask=None):
+        """`query` with the cross-attention's keys and values already projected (AttentionBlock.project_kv)."""
+        return self.cross_attn.attend(self.key_query_mlp(x_T), k, v, set_mask)
 
 
 class LatentPath(nn.Module):
@@ -149,17 +173,30 @@ class LatentPath(nn.Module):
 # MAR returns m = [r_T ; z] (or r_T alone, the paper's default); the VLA's LM head is the decoder
 # p(y_T | x_T, r_T, z). The batch is one target set with one z, so eq. (2) has one KL for the whole batch,
 # summed over dz; MetaVLA.forward weighs it against the batch's summed log-likelihood (both per target token).
+#
+# S context sets share the pairs' actions y_C: S = 1 when MAR reads once per sample, S = the decoded positions
+# when it reads at each of them (MetaVLA's "per-position" reading): set j pairs each context frame's hidden state
+# at its j-th decoded position with its action, and the target's query at position j reads set j only. Each set
+# is an ANP of its own (its memory, its latent, its KL).
 
 
 @dataclass
 class MARMemory:
-    """Everything that depends only on the context set; batch dim 1. The VLA caches it at inference."""
+    """Everything that depends only on the context: S sets of Nc pairs. The VLA caches it at inference, so that a
+    query costs g(x_T), one attention over projected keys and values, and the block's output layers."""
 
-    r_C: torch.Tensor  # (1, Nc, C) deterministic context reps
-    k_C: torch.Tensor  # (1, Nc, C) cross-attention keys g(x_C)
-    set_mask: torch.Tensor  # (1, Nc) bool, True = a real context pair
-    prior_mu: torch.Tensor | None = None  # (1, dz) mean of q(z | s̄_C); stochastic path only
-    prior_sigma: torch.Tensor | None = None  # (1, dz)
+    k: torch.Tensor  # (S, nh, Nc, hs) cross-attention keys: k_proj(g(x_C)), per head
+    v: torch.Tensor  # (S, nh, Nc, hs) its values: v_proj(r_C), r_C the self-attended context reps
+    set_mask: torch.Tensor  # (S, Nc) bool, True = a real context pair
+    prior_mu: torch.Tensor | None = None  # (S, dz) mean of q(z | s̄_C); stochastic path only
+    prior_sigma: torch.Tensor | None = None  # (S, dz)
+
+    def at(self, j: int) -> MARMemory:
+        """Set j alone (S = 1): the memory one decoded position reads."""
+        pick = slice(j, j + 1)
+        return MARMemory(self.k[pick], self.v[pick], self.set_mask[pick],
+                         None if self.prior_mu is None else self.prior_mu[pick],
+                         None if self.prior_sigma is None else self.prior_sigma[pick])
 
 
 class MAR(nn.Module):
@@ -178,67 +215,91 @@ class MAR(nn.Module):
         self.out_dim = hidden + latent_dim if stochastic else hidden  # m = [r_T ; z] or r_T
 
     def _pairs(self, x, y, y_mask):
-        """x (N, x_dim), y (N, y_dim), y_mask (N, y_dim) bool -> (1, N, pair_dim).
+        """x (S, N, x_dim), y (N, y_dim), y_mask (N, y_dim) bool -> (S, N, pair_dim): each set's x with the
+        same actions.
 
         Our choice for mixing 7-DoF and 14-DoF actions in one memory: y is embedded as
         [y * y_mask ; y_mask], so a padded dim is told apart from a real zero and its value is unused.
         """
-        N = x.shape[0]
-        if x.shape != (N, self.x_dim) or y.shape != (N, self.y_dim):
+        S, N = x.shape[:2]
+        if x.shape[2:] != (self.x_dim,) or y.shape != (N, self.y_dim):
             raise ValueError(f"MAR expects x ({N}, {self.x_dim}) and y ({N}, {self.y_dim}), "
-                             f"got x {tuple(x.shape)}, y {tuple(y.shape)}")
+                             f"got x {tuple(x.shape[1:])}, y {tuple(y.shape)}")
         if y_mask is None:
             y_mask = torch.ones_like(y, dtype=torch.bool)
         if y_mask.shape != y.shape or y_mask.dtype != torch.bool:
             raise ValueError(f"y_mask must be bool {tuple(y.shape)}, got {y_mask.dtype} {tuple(y_mask.shape)}")
         y = torch.where(y_mask, y, 0)  # where, not *, so NaN/garbage in padded dims cannot leak
-        return torch.cat([x, y, y_mask.to(x.dtype)], dim=-1).unsqueeze(0)  # (1, N, pair_dim)
+        y_part = torch.cat([y, y_mask.to(x.dtype)], dim=-1).expand(S, -1, -1)  # (S, N, 2 y_dim)
+        return torch.cat([x, y_part], dim=-1)  # (S, N, pair_dim)
 
     def encode_context(self, x_C, y_C, y_mask, set_mask=None):
-        """x_C (Nc, x_dim), y_C (Nc, y_dim), y_mask (Nc, y_dim) bool, set_mask (Nc,) bool -> MARMemory.
+        """x_C (Nc, x_dim), or (S, Nc, x_dim) for S sets; y_C (Nc, y_dim), y_mask (Nc, y_dim) bool; set_mask
+        (Nc,) or (S, Nc) bool -> MARMemory.
 
         Runs with autograd as called, so MAR's weights learn through the context encoding.
         """
-        Nc = x_C.shape[0]
+        x_C = x_C if x_C.dim() == 3 else x_C.unsqueeze(0)  # (S, Nc, x_dim)
+        S, Nc = x_C.shape[:2]
         if set_mask is None:
-            set_mask = torch.ones(Nc, dtype=torch.bool, device=x_C.device)
-        if set_mask.shape != (Nc,) or set_mask.dtype != torch.bool or not set_mask.any():
-            raise ValueError(f"set_mask must be bool ({Nc},) with at least one True, "
-                             f"got {set_mask.dtype} {tuple(set_mask.shape)}, {int(set_mask.sum())} True")
+            set_mask = torch.ones(S, Nc, dtype=torch.bool, device=x_C.device)
+        set_mask = set_mask if set_mask.dim() == 2 else set_mask.unsqueeze(0)  # (S, Nc)
+        if set_mask.shape != (S, Nc) or set_mask.dtype != torch.bool or not set_mask.any(1).all():
+            raise ValueError(f"set_mask must be bool ({Nc},) with at least one True per set, "
+                             f"got {set_mask.dtype} {tuple(set_mask.shape)}, {set_mask.sum(-1).tolist()} True")
         # Zero padded entries (where, not *): masked attention and mean then ignore them, and nothing
         # non-finite in a padded row can reach a real one through 0 * NaN.
-        x_C = torch.where(set_mask[:, None], x_C, 0)
-        pairs_C = torch.where(set_mask[None, :, None], self._pairs(x_C, y_C, y_mask), 0)  # (1, Nc, pair_dim)
-        set_mask = set_mask.unsqueeze(0)  # (1, Nc)
-        r_C, k_C = self.deterministic.encode(x_C.unsqueeze(0), pairs_C, set_mask)
+        x_C = torch.where(set_mask[..., None], x_C, 0)
+        pairs_C = torch.where(set_mask[..., None], self._pairs(x_C, y_C, y_mask), 0)  # (S, Nc, pair_dim)
+        r_C, k_C = self.deterministic.encode(x_C, pairs_C, set_mask)  # (S, Nc, C) each
+        k, v = self.deterministic.cross_attn.project_kv(k_C, r_C)  # (S, nh, Nc, hs) each
         if self.latent is None:
-            return MARMemory(r_C, k_C, set_mask)
+            return MARMemory(k, v, set_mask)
         prior = self.latent(pairs_C, set_mask)  # q(z | s̄_C)
-        return MARMemory(r_C, k_C, set_mask, prior.mean, prior.stddev)
+        return MARMemory(k, v, set_mask, prior.mean, prior.stddev)
 
     def forward(self, x_T, memory, y_T=None, y_T_mask=None):
-        """x_T (B, x_dim) -> (m (B, out_dim), kl scalar or None).
+        """x_T (B, x_dim) with a memory of one set -> (m (B, out_dim), kl scalar or None); or x_T (B, S, x_dim),
+        query j reading set j -> m (B, S, out_dim).
 
-        Training with the stochastic path and y_T given: posterior q(z | s̄_T) from the batch's own
-        (x_T, y_T) pairs, one z shared by the batch (one context set, one prior; the paper's s̄_T is a
-        mean over all target reps), and kl = KL(q(z|s̄_T) || q(z|s̄_C)).sum(-1), the set's one KL. The ANP's targets
-        include its contexts; here the batch and the context bank are disjoint, so s̄_T uses the batch.
-        Otherwise (eval, or no y_T) z = prior mean and kl = None.
+        Training with the stochastic path and y_T given: per set, the posterior q(z | s̄_T) from the batch's
+        own (x_T, y_T) pairs, one z shared by the batch (one context set, one prior; the paper's s̄_T is a
+        mean over all target reps), and kl = KL(q(z|s̄_T) || q(z|s̄_C)) summed over dz and the sets, each set's
+        one KL. The ANP's targets include its contexts; here the batch and the context bank are disjoint, so s̄_T
+        uses the batch. Otherwise (eval, or no y_T) z = prior mean and kl = None.
         """
-        if x_T.dim() != 2 or x_T.shape[1] != self.x_dim:
-            raise ValueError(f"MAR expects x_T (B, {self.x_dim}), got {tuple(x_T.shape)}")
+        one = x_T.dim() == 2
+        x_T = x_T.unsqueeze(1) if one else x_T  # (B, S, x_dim)
+        S = memory.k.shape[0]
+        if x_T.dim() != 3 or x_T.shape[1:] != (S, self.x_dim):
+            raise ValueError(f"MAR expects x_T (B, {self.x_dim}) or (B, S, {self.x_dim}) with S = {S} context "
+                             f"sets, got {tuple(x_T.shape)}")
         B = x_T.shape[0]
-        r_T = self.deterministic.query(x_T.unsqueeze(0), memory.r_C, memory.k_C, memory.set_mask)[0]  # (B, C)
+        queries = x_T.transpose(0, 1)  # (S, B, x_dim): set j's queries
+        r_T = self.deterministic.query_projected(queries, memory.k, memory.v, memory.set_mask)  # (S, B, C)
         if self.latent is None:
-            return r_T, None
-        if self.training and y_T is not None:
-            posterior = self.latent(self._pairs(x_T, y_T, y_T_mask))  # q(z | s̄_T), batch shape (1, dz)
-            prior = Normal(memory.prior_mu, memory.prior_sigma)
-            z = posterior.rsample()  # (1, dz), reparameterised
-            kl = kl_divergence(posterior, prior).sum(-1)[0]
+            m, kl = r_T, None
         else:
-            z, kl = memory.prior_mu, None  # never the target-informed posterior at eval (label leak)
-        return torch.cat([r_T, z.expand(B, -1)], dim=-1), kl  # m = [r_T ; z]  (B, C + dz)
+            if self.training and y_T is not None:
+                posterior = self.latent(self._pairs(queries, y_T, y_T_mask))  # q(z | s̄_T), batch shape (S, dz)
+                prior = Normal(memory.prior_mu, memory.prior_sigma)
+                z = posterior.rsample()  # (S, dz), reparameterised
+                kl = kl_divergence(posterior, prior).sum()
+            else:
+                z, kl = memory.prior_mu, None  # never the target-informed posterior at eval (label leak)
+            m = torch.cat([r_T, z[:, None].expand(-1, B, -1)], dim=-1)  # m = [r_T ; z]  (S, B, C + dz)
+        m = m.transpose(0, 1)  # (B, S, out_dim)
+        return (m[:, 0] if one else m), kl
+
+    @torch.no_grad()
+    def attention(self, x_T, memory):
+        """What each query reads: the cross-attention's weights over the context pairs, averaged over heads.
+        x_T as in `forward` -> (B, Nc), or (B, S, Nc)."""
+        one = x_T.dim() == 2
+        queries = (x_T.unsqueeze(1) if one else x_T).transpose(0, 1)  # (S, B, x_dim)
+        w = self.deterministic.cross_attn.weights(self.deterministic.key_query_mlp(queries), memory.k,
+                                                  memory.set_mask).mean(1).transpose(0, 1)  # (B, S, Nc)
+        return w[:, 0] if one else w
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -106,6 +106,9 @@ class LlamaConfig:
             raise ValueError(f"LlamaConfig: heads {self.heads} must be a multiple of kv_heads {self.kv_heads}")
 
 
+MAR_READINGS = ("once", "per-position")
+
+
 @dataclass
 class MetaVLAConfig:
     towers: tuple = (ViTConfig(),)
@@ -125,6 +128,10 @@ class MetaVLAConfig:
     mar_latent: int = 2048
     mar_heads: int = 8
     mar_y_width: int = 14  # context actions padded to the widest action in the bank (bimanual: 14)
+    # Where MAR reads (MAR_READINGS; docs/design.md, "MAR's reading"): "once", one query per sample, the hidden
+    # state before the first action token, whose W_m m is added at every position; "per-position", a query at
+    # every decoded position (plan and action tokens), reading the context frames' hidden states at that position.
+    mar_reading: str = "once"
     # LoRA adapters on the backbone's linear layers (0 = none); stored so a LoRA checkpoint reloads as is.
     lora_rank: int = 0
     lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
@@ -153,6 +160,18 @@ class MetaVLAConfig:
             raise ValueError(f"MetaVLAConfig: mar_y_width {self.mar_y_width} is smaller than action_dim {self.action_dim}")
         if self.plan_tokens < 0:
             raise ValueError(f"MetaVLAConfig: plan_tokens must be 0 (none) or more, got {self.plan_tokens}")
+        if self.mar_reading not in MAR_READINGS:
+            raise ValueError(f"MetaVLAConfig: mar_reading must be one of {', '.join(MAR_READINGS)}, got {self.mar_reading!r}")
+
+    @property
+    def decoded_tokens(self) -> int:
+        """The tokens predict_action decodes: the plan, then one per action dimension."""
+        return self.plan_tokens + self.action_dim
+
+    @property
+    def mar_sets(self) -> int:
+        """MAR's context sets: one, or one per decoded position (the per-position reading)."""
+        return self.decoded_tokens if self.mar_reading == "per-position" else 1
 
     @property
     def image_size(self) -> int:
@@ -848,18 +867,32 @@ class MetaVLA(nn.Module):
         P = self.config.n_patches
         return torch.cat([mask[:, :1], mask.new_full((mask.shape[0], P), fill), mask[:, 1:]], dim=1)
 
-    def mar_vector(self, x_T, y_T=None, y_T_mask=None):
-        """m = MAR(x_T; context memory) (B, dm) and the KL term (stochastic path, training only)."""
+    def context_memory(self):
+        """MAR's anp.MARMemory of the installed context. Training encodes the (fixed) context pairs again at
+        every step, so that gradients reach MAR's context encoders; at inference the memory is encoded once and
+        reused until the context changes."""
         if self.context is None:
             raise RuntimeError("MetaVLA: MAR needs a context memory; call set_context(x_C, y_C, y_mask) first")
-        if self.training or self._memory is None:
-            # Training re-encodes the (fixed, cached) context pairs at every step so that gradients reach
-            # MAR's context encoders; at inference the memory is encoded once and reused.
-            memory = self.mar.encode_context(*self.context)
-            self._memory = None if self.training else memory
-        else:
-            memory = self._memory
-        return self.mar(x_T, memory, y_T=y_T, y_T_mask=y_T_mask)
+        if not self.training and self._memory is not None:
+            return self._memory
+        x_C, y_C, y_mask = self.context
+        set_mask = None
+        if self.config.mar_reading == "per-position":  # set j: every frame's hidden state at its j-th decoded position
+            x_C = x_C.transpose(0, 1)  # (J, Nc, C)
+            decoded = self.config.plan_tokens + y_mask.sum(1)  # (Nc,) a frame with a shorter action has fewer
+            set_mask = torch.arange(len(x_C), device=x_C.device)[:, None] < decoded[None]  # (J, Nc)
+        memory = self.mar.encode_context(x_C, y_C, y_mask, set_mask)
+        self._memory = None if self.training else memory
+        return memory
+
+    def mar_vector(self, x_T, y_T=None, y_T_mask=None):
+        """m = MAR(x_T; context memory), (B, dm) or per position (B, J, dm), and the KL term (stochastic
+        path, training only)."""
+        return self.mar(x_T, self.context_memory(), y_T=y_T, y_T_mask=y_T_mask)
+
+    def read_positions(self, query):
+        """query (B,): the position before the first decoded token -> (B, mar_sets) the positions MAR reads at."""
+        return query[:, None] + torch.arange(self.config.mar_sets, device=query.device)
 
     @torch.no_grad()
     def query_features(self, images, instructions) -> torch.Tensor:
@@ -871,9 +904,29 @@ class MetaVLA(nn.Module):
         h = self.llm.hidden(self.embed(self.preprocess(images), input_ids), mask)
         return hidden_at(h, mask.sum(1) - 1)
 
+    @torch.no_grad()
+    def context_features(self, images, instructions, actions, action_mask, plans=None) -> torch.Tensor:
+        """x_C of context frames: (B, C) as query_features when MAR reads once; with the per-position reading
+        (B, J, C), the hidden states at the J decoded positions with the frame's own plan and action tokens as
+        input (the targets' in training are theirs, too)."""
+        if self.config.mar_reading == "once":
+            return self.query_features(images, instructions)
+        input_ids, attention_mask, labels = self.tokenize(instructions, actions, action_mask, plans=plans)
+        mask = self.expand_mask(attention_mask, 1)
+        h = self.llm.hidden(self.embed(self.preprocess(images), input_ids), mask)  # (B, T', C)
+        query = (self.expand_mask(labels, IGNORE_INDEX) != IGNORE_INDEX).long().argmax(1) - 1
+        reads = self.read_positions(query).clamp(max=h.shape[1] - 1)  # a frame with fewer tokens: masked in MAR
+        return h[torch.arange(len(h), device=h.device)[:, None], reads]  # (B, J, C)
+
     def set_context(self, x_C, y_C, y_mask):
-        """Install the context memory: x_C (Nc, C) backbone features, y_C (Nc, mar_y_width) normalised
-        actions zero-padded, y_mask (Nc, mar_y_width) bool. Computed without gradient (docs/design.md, "The context memory")."""
+        """Install the context memory: x_C (Nc, C) backbone features (per-position reading: (Nc, J, C)), y_C
+        (Nc, mar_y_width) normalised actions zero-padded, y_mask (Nc, mar_y_width) bool. Computed without
+        gradient (docs/design.md, "The context memory")."""
+        c = self.config
+        want = (c.llm.hidden,) if c.mar_reading == "once" else (c.mar_sets, c.llm.hidden)
+        if tuple(x_C.shape[1:]) != want:
+            raise ValueError(f"set_context: x_C of shape {tuple(x_C.shape)}, expected (Nc, {', '.join(map(str, want))}) "
+                             f"for MAR's {c.mar_reading} reading")
         w = self.llm.lm_head.weight
         self.context = (x_C.detach().to(w.device, w.dtype), y_C.detach().to(w.device, w.dtype), y_mask.to(w.device).bool())
         self._memory = None
@@ -900,16 +953,24 @@ class MetaVLA(nn.Module):
         else:
             query = mask.sum(1) - 1
         x_T = hidden_at(h, query)  # (B, C)
-        kl = None
-        if mar_vector is None and self.mar is not None:
+        kl, bias = None, None  # bias: W_m m, (B, 1, V) the same at every position, or (B, J, V) at the J decoded ones
+        if mar_vector is not None:
+            bias = self.mar_head(mar_vector)[:, None]
+        elif self.mar is not None:
             y_T, y_T_mask = (self.label_actions(full_labels) if full_labels is not None else (None, None))
-            mar_vector, kl = self.mar_vector(x_T, y_T, y_T_mask)
-        bias = None if mar_vector is None else self.mar_head(mar_vector)  # (B, V): W_m m, the same at every position
+            if self.config.mar_reading == "per-position":
+                reads = self.read_positions(query).clamp(max=h.shape[1] - 1)  # (B, J); without labels only the first is real
+                m, kl = self.mar_vector(h[torch.arange(B, device=h.device)[:, None], reads], y_T, y_T_mask)  # (B, J, dm)
+            else:
+                m, kl = self.mar_vector(x_T, y_T, y_T_mask)
+                m = m[:, None]  # (B, 1, dm)
+            bias = self.mar_head(m)
         logits = None
         if all_logits or full_labels is None:
             logits = self.llm.lm_head(h)  # (B, T', V)
             if bias is not None:
-                logits = logits + bias[:, None, :]
+                logits = logits + mar_bias_at(bias, query, torch.arange(B, device=h.device)[:, None],
+                                              torch.arange(h.shape[1], device=h.device)[None])
         out = VLAOutput(logits=logits, kl=kl, x_T=x_T)
         if full_labels is not None:
             if logits is not None:
@@ -919,7 +980,8 @@ class MetaVLA(nn.Module):
                 labelled = target != IGNORE_INDEX  # (B, T' - 1)
                 rows = self.llm.lm_head(h[:, :-1][labelled])  # (N, V)
                 if bias is not None:
-                    rows = rows + bias[labelled.nonzero()[:, 0]]
+                    where = labelled.nonzero()  # (N, 2): sample, position
+                    rows = rows + mar_bias_at(bias, query, where[:, 0], where[:, 1])
                 metrics = labelled_metrics(rows, target, self.action_tokenizer, self.config.plan_tokens)
             out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = metrics
             # eq. (2) is a bound on the batch's summed log-likelihood, with one KL for the batch (one target set,
@@ -971,7 +1033,13 @@ class MetaVLA(nn.Module):
         h = self.llm.hidden(self.embed(self.preprocess(images), input_ids), mask, cache)  # (B, T', C)
         last = mask.sum(1) - 1
         x_T = hidden_at(h, last)  # (B, C)
-        bias = self.mar_head(self.mar_vector(x_T)[0]) if self.mar is not None else 0.0  # (B, V), once per action
+        per_position = self.mar is not None and self.config.mar_reading == "per-position"
+        if per_position and n_plan + A > self.config.mar_sets:
+            raise ValueError(f"predict_action: {key}'s actions have {A} dimensions; this model's MAR reads at "
+                             f"{self.config.mar_sets} decoded positions ({n_plan} plan + {self.config.action_dim} action tokens)")
+        memory = self.context_memory() if self.mar is not None else None
+        # W_m m (B, V): once per action, or at each decoded position from its own set of the memory
+        bias = 0.0 if memory is None else self.mar_head(self.mar(x_T, memory.at(0) if per_position else memory)[0])
         logits = self.llm.lm_head(x_T) + bias
         tokens = []
         for step in range(n_plan + A):
@@ -980,7 +1048,10 @@ class MetaVLA(nn.Module):
             tokens.append(next_id)
             if step + 1 < n_plan + A:
                 h = self.llm.hidden(self.llm.embed_tokens(next_id[:, None]), torch.ones_like(next_id[:, None]), cache)
-                logits = self.llm.lm_head(h[:, -1]) + bias
+                x = h[:, -1]  # (B, C)
+                if per_position:
+                    bias = self.mar_head(self.mar(x, memory.at(step + 1))[0])
+                logits = self.llm.lm_head(x) + bias
         if was_training:
             self.train()
         ids = torch.stack(tokens, dim=1).cpu().numpy()  # (B, n_plan + A)
@@ -1051,6 +1122,16 @@ class MetaVLA(nn.Module):
             t = loading.load_tensors(memory, ("x_C", "y_C", "y_mask"))
             model.set_context(t["x_C"], t["y_C"], t["y_mask"])
         return model
+
+
+def mar_bias_at(bias, query, rows, positions):
+    """W_m m for the logits at (rows, positions), two index tensors of one (broadcast) shape -> (..., V). bias
+    (B, 1, V) applies at every position; (B, J, V) at the J positions after `query` (B,), and 0 elsewhere."""
+    if bias.shape[1] == 1:
+        return bias[rows, 0]
+    j = positions - query[rows]  # the decoded position each logit row predicts from
+    inside = (j >= 0) & (j < bias.shape[1])
+    return bias[rows, j.clamp(0, bias.shape[1] - 1)] * inside[..., None]
 
 
 def hidden_at(h, positions):

@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 import evaluate
 import loading
 import toy_world
@@ -40,7 +42,12 @@ ROWS = {  # name: (the paper's row and its LIBERO average, train.py flags beyond
     "metavla": ("MetaVLA (77.8)", ["--recipe", "metavla"]),
     "metavla+aux": ("MetaVLA, auxiliary tasks in the context bank (79.3)", ["--recipe", "metavla", "--aux", AUX]),
     "metavla-stochastic": ("MetaVLA-stochastic (not in table 1)", ["--recipe", "metavla-stochastic"]),
+    "metavla-per-position": ("MetaVLA, MAR read at each decoded position (not in table 1)",
+                             ["--recipe", "metavla", "--mar-reading", "per-position"]),
 }
+# Success against steps (the paper's efficiency claim, 75K steps against SFT's 240K): these rows are also
+# evaluated at every quarter of their steps (--curve-points), 2 trials per task (--curve-trials; train.py --eval-every).
+CURVE_ROWS = ("sft", "metavla", "metavla-per-position")
 ABLATIONS = {"mar-off": ["--mar", "off"], "context-shuffled": ["--context", "shuffled"],  # evaluate.py flags
              "context-redraw": ["--context", "redraw"]}
 SUITES = toy_world.TOY_SUITES
@@ -59,16 +66,22 @@ def parse_args(argv=None):
     p.add_argument("--seeds", default=SEEDS, help=f"comma-separated training seeds (default {SEEDS})")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows (default all: {', '.join(ROWS)})")
     p.add_argument("--out", default="runs/table1", help="the table's directory (default runs/table1)")
+    p.add_argument("--curve-points", type=int, default=4, help=f"closed-loop evaluations of the rows {', '.join(CURVE_ROWS)} "
+                   "at this many evenly spaced steps, the last at the end (default 4)")
+    p.add_argument("--curve-trials", type=int, default=2, help="trials per task at each of those points (default 2)")
     args, train_flags = p.parse_known_args(argv)
     try:
         args.seeds = [int(s) for s in args.seeds.split(",")]
     except ValueError:
         raise TableError(f"--seeds {args.seeds}: expected comma-separated integers, e.g. 7,8,9") from None
+    if args.curve_points < 1:
+        raise TableError(f"--curve-points {args.curve_points}: expected 1 or more")
     args.rows = args.rows.split(",")
     unknown = [r for r in args.rows if r not in ROWS]
     if unknown:
         raise TableError(f"--rows: unknown row {unknown[0]!r}, expected some of {', '.join(ROWS)}")
-    fixed = {"--recipe", "--aux", "--aux-data", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json"}
+    fixed = {"--recipe", "--aux", "--aux-data", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
+             "--mar-reading", "--eval-every", "--curve-trials"}
     clash = [f for f in train_flags if f.split("=")[0] in fixed]
     if clash:
         raise TableError(f"{clash[0]}: the table sets it for each run; give the other train.py flags only")
@@ -90,6 +103,9 @@ def run_argv(args, name: str, seed: int, out: Path, train_flags, vision_from: Pa
     argv = ["--tiny", *ROWS[name][1], "--seed", str(seed), "--save-every", str(SAVE_EVERY), *train_flags]
     if vision_from is not None:
         argv += ["--vision-from", str(vision_from)]
+    if name in CURVE_ROWS:
+        steps = train.parse_args(argv)[1].max_steps
+        argv += ["--eval-every", str(max(1, steps // args.curve_points)), "--curve-trials", str(args.curve_trials)]
     return argv + ["--out", str(out)]
 
 
@@ -131,6 +147,27 @@ def add_ablations(line: dict, where: Path) -> bool:
     return bool(missing)
 
 
+def add_curve(args, line: dict, where: Path, train_flags) -> bool:
+    """Success against steps for a finished line of CURVE_ROWS that lacks it (one trained before the curve was
+    part of the table): the same run again, the same flags and seed, with the curve's evaluations, in
+    WHERE/curve-run. Training is deterministic and the evaluations leave it as it is (train.Run.curve_point), so
+    the run ends with the line's weights; `curve_run_same_weights` says whether it did. -> whether one was added."""
+    if line["row"] not in CURVE_ROWS or "curve" in line:
+        return False
+    rerun = where / "curve-run"
+    print(f"table1: {line['row']}, seed {line['seed']}: trained again for success against steps", file=sys.stderr)
+    vision_from = Path(line["vision_from"]) if line.get("vision_from") else None
+    train_run([*run_argv(args, line["row"], line["seed"], rerun, train_flags, vision_from), "--eval-trials", "0"], rerun)
+    line["curve"] = loading.read_jsonl(rerun / train.CURVE, TableError)
+    line["curve_run_same_weights"] = same_weights(Path(line["checkpoint"]), rerun / "checkpoint")
+    return True
+
+
+def same_weights(a: Path, b: Path) -> bool:
+    ta, tb = ({k: v for f in loading.checkpoint_files(c) for k, v in loading.load_tensors(f).items()} for c in (a, b))
+    return ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
 def write_results(path: Path, done: dict) -> None:
     """results.jsonl, rewritten beside and renamed: a crash leaves the old file."""
     tmp = path.with_name(f".{path.name}.tmp")
@@ -154,6 +191,8 @@ def run_table(args, train_flags) -> list:
                 line = done[(name, seed)]
                 if add_ablations(line, where):  # an evaluation that was cut off, or one added since
                     write_results(results_path, done)
+                if add_curve(args, line, where, train_flags):
+                    write_results(results_path, done)
                 continue
             print(f"table1: {name}, seed {seed} ({len(done) + 1} of {total})", file=sys.stderr)
             t0 = time.time()
@@ -163,6 +202,8 @@ def run_table(args, train_flags) -> list:
                     "steps": summary["steps"], "train_seconds": summary["seconds"], "checkpoint": summary["checkpoint"],
                     "vision_from": summary.get("vision_from"), "success_rate": summary.get("success_rate"),
                     "per_suite": summary.get("per_suite")}
+            if name in CURVE_ROWS:
+                line["curve"] = loading.read_jsonl(where / train.CURVE, TableError)
             add_ablations(line, where)
             line["wall_seconds"] = round(time.time() - t0, 1)
             done[(name, seed)] = line
@@ -206,7 +247,59 @@ def markdown(lines: list) -> str:
     text.append("")
     text.append(f"Success rate in %, mean over seeds {', '.join(map(str, seeds))} (min-max in brackets); "
                 f"{lines[0]['steps']} steps per run; {hours:.1f} h of runs in all.")
-    return "\n".join(text) + "\n"
+    curves = curve_table(lines)
+    return "\n".join(text + ([""] + curves if curves else [])) + "\n"
+
+
+def curves_of(lines: list) -> dict:
+    """{row: {step: [overall success per seed]}} of the lines that hold a curve."""
+    out: dict = {}
+    for line in lines:
+        for point in line.get("curve", []):
+            out.setdefault(line["row"], {}).setdefault(point["step"], []).append(100 * point["success_rate"])
+    return out
+
+
+def curve_table(lines: list) -> list:
+    """Success against steps, as markdown lines: one row per table row, one column per evaluated step."""
+    curves = curves_of(lines)
+    if not curves:
+        return []
+    steps = sorted({step for points in curves.values() for step in points})
+    trials = next(p["trials"] for line in lines for p in line.get("curve", []))
+    text = ["| row | " + " | ".join(f"step {s}" for s in steps) + " |", "|" + " --- |" * (len(steps) + 1)]
+    for name, points in curves.items():
+        cells = [f"{statistics.mean(points[s]):.1f} ({min(points[s]):.0f}-{max(points[s]):.0f})" if s in points else ""
+                 for s in steps]
+        text.append(f"| {ROWS[name][0]} | " + " | ".join(cells) + " |")
+    text.append("")
+    text.append(f"Closed-loop success in % during training, {trials} trials per task, mean over the seeds (min-max).")
+    return text
+
+
+def steps_chart(lines: list, png: Path) -> None:
+    """Success against steps: a line per row through the mean over seeds, each seed a dot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for i, (name, points) in enumerate(curves_of(lines).items()):
+        steps = sorted(points)
+        color = f"C{list(ROWS).index(name)}"
+        ax.plot(steps, [statistics.mean(points[s]) for s in steps], "-o", color=color, label=ROWS[name][0], ms=4)
+        for step in steps:
+            ax.scatter([step] * len(points[step]), points[step], s=9, color="black", zorder=3)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("closed-loop success (%)")
+    ax.set_ylim(0, 70)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title("Success against steps: lines the mean over seeds, dots the seeds")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
 
 
 def chart(lines: list, png: Path) -> None:
@@ -245,8 +338,7 @@ def chart(lines: list, png: Path) -> None:
                 "success_rate", float("nan"))) for r in runs]
             right.bar(x, sum(vals) / len(vals), width * 0.95, color=f"C{5 + j}", label=variant if x == xs[0] else None)
             right.scatter([x] * len(vals), vals, s=10, color="black", zorder=3)
-    right.set_xticks(range(len(meta)), [ROWS[n][0].split(" (")[0].replace(", auxiliary tasks in the context bank", " + aux")
-                                        for n in meta], fontsize=8)
+    right.set_xticks(range(len(meta)), meta, fontsize=8)  # the rows' names (--rows)
     right.set_ylim(0, 70)
     right.grid(axis="y", alpha=0.3)
     right.legend(fontsize=8, title="evaluated", ncol=2, loc="upper right")
@@ -266,8 +358,12 @@ def main(argv=None) -> int:
     out = Path(args.out)
     (out / "table1.md").write_text(markdown(lines))
     chart(lines, out / "table1.png")
+    written = [out / "results.jsonl", out / "table1.md", out / "table1.png"]
+    if curves_of(lines):
+        steps_chart(lines, out / "steps.png")
+        written.append(out / "steps.png")
     print(markdown(lines))
-    print(f"{out / 'results.jsonl'}\n{out / 'table1.md'}\n{out / 'table1.png'}", file=sys.stderr)
+    print("\n".join(map(str, written)), file=sys.stderr)
     return 0
 
 

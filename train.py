@@ -101,6 +101,8 @@ class TrainConfig:
     save_every: int = 0  # 0 = save only at the end
     log_every: int = 10
     eval_trials: int = 0  # > 0: after training, closed-loop evaluation with this many trials per task
+    eval_every: int = 0  # > 0: also every N steps and at the end, --curve-trials per task: success against steps
+    curve_trials: int = 2
     merge_lora: bool = False  # write LoRA-merged weights in the final checkpoint
 
     def __post_init__(self):
@@ -125,6 +127,9 @@ class TrainConfig:
         if not 0 <= self.eval_trials <= toy_world.N_INIT_STATES:
             raise ValueError(f"--eval-trials must be 0 (none) to {toy_world.N_INIT_STATES} (the toy tasks' initial "
                              f"states), got {self.eval_trials}")
+        if self.eval_every < 0 or not 1 <= self.curve_trials <= toy_world.N_INIT_STATES:
+            raise ValueError(f"--eval-every must be 0 (none) or more and --curve-trials 1 to {toy_world.N_INIT_STATES}, "
+                             f"got {self.eval_every} and {self.curve_trials}")
         if self.target_sampling not in ("", *data.TARGET_SAMPLING):
             raise ValueError(f"--target-sampling must be one of {', '.join(data.TARGET_SAMPLING)}, got {self.target_sampling!r}")
         if self.full_data and self.uses_mar:
@@ -159,9 +164,9 @@ class TrainConfig:
 
 # Model fields that may be set from the command line (MAR sizes, image pipeline); the architecture
 # itself comes from `--tiny` or from the checkpoint given by `--init`.
-MODEL_FLAGS = ("mar_hidden", "mar_latent", "mar_heads", "center_crop")
+MODEL_FLAGS = ("mar_hidden", "mar_latent", "mar_heads", "mar_reading", "center_crop")
 # Fields that may differ between a run and its `--resume` (everything else must match the checkpoint).
-RESUMABLE = {"max_steps", "save_every", "log_every", "eval_trials", "out", "merge_lora"}
+RESUMABLE = {"max_steps", "save_every", "log_every", "eval_trials", "eval_every", "curve_trials", "out", "merge_lora"}
 
 
 class TrainError(ValueError):
@@ -250,10 +255,16 @@ def flag_help() -> dict:
         "log_every": "steps per metrics.jsonl row and progress-bar update",
         "eval_trials": f"after training, closed-loop trials per task of the toy suites (0 = none, at most "
                        f"{toy_world.N_INIT_STATES})",
+        "eval_every": "closed-loop success every N steps and at the end, into curve.jsonl (0 = none); training goes "
+                      "on exactly as without",
+        "curve_trials": f"trials per task at each --eval-every point (1 to {toy_world.N_INIT_STATES})",
         "merge_lora": "write LoRA-merged weights into the final checkpoint",
         "mar_hidden": "MAR's width (paper: 2048)",
         "mar_latent": "the stochastic path's latent size dz (paper: 2048)",
         "mar_heads": "MAR's attention heads",
+        "mar_reading": f"where MAR reads: {' or '.join(mv.MAR_READINGS)} (once: one query before the action, its W_m m "
+                       "added at every position; per-position: a query at each decoded token, keys from the same "
+                       "position of the context frames)",
         "center_crop": "take the 0.9-area centre crop at evaluation (the model's setting for its checkpoint)",
     }
 
@@ -434,7 +445,7 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
     if model.config.plan_tokens != cfg.plan_tokens:  # no weights depend on it: an --init model takes the run's
         model.config = dataclasses.replace(model.config, plan_tokens=cfg.plan_tokens)
     if cfg.uses_mar and model.mar is None:
-        sizes = {k: overrides[k] for k in ("mar_hidden", "mar_latent", "mar_heads") if k in overrides}
+        sizes = {k: overrides[k] for k in ("mar_hidden", "mar_latent", "mar_heads", "mar_reading") if k in overrides}
         model.enable_mar(stochastic=cfg.recipe == "metavla-stochastic", **sizes)
     if not cfg.uses_mar and model.mar is not None:
         raise TrainError(f"--recipe sft: the --init checkpoint {cfg.init} already has MAR")
@@ -474,14 +485,19 @@ def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> float:
 
 
 @torch.no_grad()
-def refresh_context(model: mv.MetaVLA, bank, chunk: int = 64) -> dict:
-    """Encode the bank's next draw with the current backbone: x_C (Nc, C) and y_C (Nc, 14) + mask.
-    Returns the bank's state from before the draw, so that the same draw can be encoded again."""
+def refresh_context(model: mv.MetaVLA, bank, plans: dict | None = None, chunk: int = 64) -> dict:
+    """Encode the bank's next draw with the current backbone: x_C (Nc, C) (per-position reading: (Nc, J, C))
+    and y_C (Nc, 14) + mask. `plans`: the plan labels per dataset (plan_labels), which the per-position reading
+    gives the context frames as input. Returns the bank's state from before the draw, so that the same draw can
+    be encoded again."""
     before = bank.state_dict()
     batch = bank.draw()
+    frame_plans = batch_plans(plans, batch) if model.config.mar_sets > 1 else None  # read once: the prompt alone
     was_training = model.training
     model.eval()
-    x_C = torch.cat([model.query_features(batch.images[i:i + chunk], batch.instructions[i:i + chunk])
+    x_C = torch.cat([model.context_features(batch.images[i:i + chunk], batch.instructions[i:i + chunk],
+                                            batch.actions[i:i + chunk], batch.action_mask[i:i + chunk],
+                                            None if frame_plans is None else frame_plans[i:i + chunk])
                      for i in range(0, len(batch.instructions), chunk)])
     model.train(was_training)
     W = model.config.mar_y_width
@@ -507,7 +523,7 @@ def fresh_context(model: mv.MetaVLA, run_dir: Path, data_dir: str | None, seed: 
     suites, aux = load_suites(cfg, tiny=not cfg.data)
     _, bank = make_banks(cfg, suites, aux, 0, 1)
     bank.draws = cfg.max_steps // cfg.K + 1 + seed  # training drew 0 .. max_steps // K
-    refresh_context(model, bank)
+    refresh_context(model, bank, plan_labels(cfg, suites, aux, model) if model.config.mar_sets > 1 else None)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -685,11 +701,18 @@ def plan_ids(model: mv.MetaVLA, plans: Plans, n: int) -> np.ndarray:  # -> (N, n
 
 def plan_labels(cfg: TrainConfig, suites: dict, aux: dict, model: mv.MetaVLA) -> dict | None:
     """{dataset: (N, n) token ids}: the plan tokens' labels for every dataset the TargetBank draws from (SFT: the
-    auxiliary tasks too), or None without plan tokens."""
+    auxiliary tasks too; MAR's per-position reading: the context bank's too), or None without plan tokens."""
     if not cfg.plan_tokens:
         return None
-    targets = {**target_suites(cfg, suites), **({} if cfg.uses_mar else aux)}
+    if model.config.mar_sets > 1:  # the context frames' plans are their input at the positions MAR reads
+        targets = {**suites, **aux}
+    else:
+        targets = {**target_suites(cfg, suites), **({} if cfg.uses_mar else aux)}
     return {name: plan_ids(model, p, cfg.plan_tokens) for name, p in expert_plans(targets, "--plan-tokens").items()}
+
+
+def batch_plans(plans: dict | None, batch) -> np.ndarray | None:  # -> (B, n) the batch's plan labels
+    return None if plans is None else np.stack([plans[n][i] for n, i in zip(batch.datasets, batch.indices)])
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -853,7 +876,9 @@ def losses_finite(loss: float, world: int, device) -> bool:
 
 # What a run writes into --out; --overwrite removes these, and nothing else the directory may hold.
 VISION_TOWER = "vision_tower.safetensors"  # stage 0's tower as it left stage 0 (for another run's --vision-from)
-RUN_FILES = ("checkpoint", "metrics.jsonl", "train_config.json", "curves.png", "eval_results.jsonl", VISION_TOWER)
+CURVE = "curve.jsonl"  # --eval-every: one row per point, {"step", "success_rate", "per_suite"}
+RUN_FILES = ("checkpoint", "metrics.jsonl", "train_config.json", "curves.png", "eval_results.jsonl", VISION_TOWER,
+             CURVE, "curve")
 
 
 def check_out(out: Path, overwrite: bool) -> None:
@@ -878,7 +903,7 @@ def remove_run(out: Path) -> None:
 
 
 def truncate_metrics(path: Path, step: int) -> None:
-    """Resume: metrics.jsonl keeps the rows of the steps the checkpoint holds. A run that crashed logged steps
+    """Resume: metrics.jsonl (and curve.jsonl) keep the rows of the steps the checkpoint holds. A run that crashed logged steps
     after its last save, which the resumed run trains and logs again; a crash while writing can also leave its
     last row cut short. Rewritten beside and renamed, so a crash here leaves the old file."""
     if not path.exists():
@@ -973,9 +998,6 @@ class Run:
     def is_main(self) -> bool:
         return self.rank == 0
 
-    def plans_of(self, batch) -> np.ndarray | None:  # (B, n) the batch's plan labels
-        return None if self.plans is None else np.stack([self.plans[n][i] for n, i in zip(batch.datasets, batch.indices)])
-
     def check_loss(self, step: int, loss: float) -> None:
         """Before the update, so the weights stay those of the last step; every rank agrees (losses_finite)."""
         if not losses_finite(loss, self.world, self.device):
@@ -997,6 +1019,22 @@ class Run:
             self.metrics_file.flush()
             bar.set_postfix(loss=f"{mean['loss']:.3f}", acc=f"{mean['action_accuracy']:.3f}", l1=f"{mean['l1_loss']:.3f}")
             self.window = []
+
+    def curve_point(self, step: int) -> None:
+        """--eval-every in the middle of the run: the weights of `step` with the memory a policy acts with (as the
+        final checkpoint holds them) go to OUT/curve/checkpoint and are evaluated (curve_row). The training
+        memory and every RNG state are put back, so that the run ends with the weights it has without."""
+        if not self.is_main:
+            return  # the other ranks wait in their next all-reduce
+        rng, training_context = rng_state(self.generator), self.model.context
+        acting_context(self)
+        ckpt = self.out / "curve" / "checkpoint"
+        self.model.save_pretrained(ckpt)
+        curve_row(self, ckpt, step)
+        shutil.rmtree(ckpt)
+        if training_context is not None:
+            self.model.set_context(*training_context)
+        set_rng_state(rng, self.generator)
 
     def save(self, step: int) -> None:
         """A resumable checkpoint in the middle of the run (finish_run writes the last one)."""
@@ -1020,11 +1058,11 @@ def train(argv=None) -> dict:
     r.t0 = time.time()
     for step in bar:
         if r.context_bank is not None and r.context_bank.due(step):
-            r.last_draw = refresh_context(model, r.context_bank)  # every K steps: new pairs (x_C, y_C), new memory
+            r.last_draw = refresh_context(model, r.context_bank, r.plans)  # every K steps: new pairs (x_C, y_C), new memory
         lr = set_lr(r.optimizer, lr_at(cfg, step))
         batch = r.target_bank.next_batch()
         px = model.preprocess(batch.images, train=cfg.image_aug, generator=r.generator)
-        ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask, plans=r.plans_of(batch))
+        ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask, plans=batch_plans(r.plans, batch))
         with autocast:
             result = r.net(px, ids, mask, labels, all_logits=False)  # loss: -eq. (2) per labelled token
         r.check_loss(step, result.loss.item())
@@ -1034,6 +1072,8 @@ def train(argv=None) -> dict:
         r.log(step, result, lr, bar)
         if cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.max_steps:
             r.save(step + 1)
+        if cfg.eval_every and (step + 1) % cfg.eval_every == 0 and step + 1 < cfg.max_steps:
+            r.curve_point(step + 1)
     bar.close()
     return finish_run(r)
 
@@ -1147,6 +1187,7 @@ def start_run(argv) -> Run:
         out.mkdir(parents=True, exist_ok=True)
         if resume:
             truncate_metrics(out / "metrics.jsonl", start)
+            truncate_metrics(out / CURVE, start)
         (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
         if vision_tower is not None:
             loading.save_tensors(vision_tower, out / VISION_TOWER)
@@ -1165,12 +1206,7 @@ def finish_run(r: Run) -> dict:
     seconds = time.time() - r.t0
     check_weights(model, cfg.max_steps)
     training_context = model.context  # resume continues from the memory the loop last trained with
-    if context_bank is not None and r.last_draw is not None:
-        # The memory a policy acts with: the last draw, re-encoded by the final weights (docs/design.md, "The context memory").
-        after = context_bank.state_dict()
-        context_bank.load_state_dict(r.last_draw)
-        refresh_context(model, context_bank)
-        context_bank.load_state_dict(after)
+    acting_context(r)
     summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux, **r.stages}
     if r.is_main:
         r.metrics_file.close()
@@ -1182,6 +1218,8 @@ def finish_run(r: Run) -> dict:
         print(f"trained {cfg.max_steps - r.start} steps in {seconds:.0f} s: accuracy {last['action_accuracy']:.3f}, "
               f"imitation loss {last['imitation_loss']:.3f}, L1 {last['l1_loss']:.4f}\n"
               f"checkpoint {ckpt}\ncurves {out / 'curves.png'}", file=sys.stderr)
+        if cfg.eval_every:
+            curve_row(r, ckpt, cfg.max_steps)
         if cfg.eval_trials:
             if r.start < cfg.max_steps:  # new weights: results an earlier run left in OUT (same flags) are not theirs
                 (out / "eval_results.jsonl").unlink(missing_ok=True)
@@ -1190,6 +1228,30 @@ def finish_run(r: Run) -> dict:
     if r.world > 1:
         torch.distributed.destroy_process_group()
     return summary
+
+
+def acting_context(r: Run) -> None:
+    """The memory a policy acts with: the run's last draw of the context bank, encoded again by the current
+    weights (docs/design.md, "The context memory"); the bank is left where it was."""
+    if r.context_bank is None or r.last_draw is None:
+        return
+    after = r.context_bank.state_dict()
+    r.context_bank.load_state_dict(r.last_draw)
+    refresh_context(r.model, r.context_bank, r.plans)
+    r.context_bank.load_state_dict(after)
+
+
+def curve_row(r: Run, ckpt: Path, step: int) -> None:
+    """One point of success against steps: `ckpt` evaluated with --curve-trials trials per task (its episodes in
+    OUT/curve/step{step}.jsonl), one row of OUT/curve.jsonl."""
+    where = r.out / "curve"
+    results = where / f"step{step}.jsonl"
+    results.unlink(missing_ok=True)  # a resumed run's weights at this step are new ones
+    row = closed_loop(ckpt, sorted(target_suites(r.cfg, r.suites)), r.cfg.curve_trials, r.device, results)
+    with open(r.out / CURVE, "a") as f:
+        f.write(json.dumps({"step": step, "trials": r.cfg.curve_trials, **row}) + "\n")
+    print(f"step {step}: closed-loop success {row.get('success_rate', float('nan')):.1%} ({r.cfg.curve_trials} trials "
+          f"per task)", file=sys.stderr)
 
 
 def closed_loop(ckpt: Path, suites: list, trials: int, device, results: Path, flags=()) -> dict:

@@ -178,3 +178,49 @@ def test_short_gp_run_anp_fits_its_context_better_than_np(seed, one_thread):
         anp.train_gp(model, 250, 1e-3, torch.Generator().manual_seed(seed), name)
     after = {k: anp.evaluate_gp(m, held_out)["context_nll"] for k, m in models.items()}
     assert after["anp"] < before["anp"] and after["anp"] < after["np"] - 0.2, (before, after)
+
+
+@pytest.mark.parametrize("stochastic", [False, True])
+def test_several_context_sets_are_each_their_own_anp(stochastic):
+    """S sets share the pairs' actions (MetaVLA's per-position reading): query j reading set j of a memory of S
+    sets gives what a memory of set j alone gives, and the stochastic KL is the sum of the sets' KLs."""
+    mar = make_mar(stochastic).train()
+    g = torch.Generator().manual_seed(5)
+    _, y_C, y_mask = context(6, 7)
+    x_C = torch.randn(3, 6, X_DIM, generator=g)  # (S, Nc, x_dim)
+    x_T = torch.randn(4, 3, X_DIM, generator=g)  # (B, S, x_dim)
+    y_T, y_T_mask = y_C[:4], y_mask[:4]
+    torch.manual_seed(0)
+    m, kl = mar(x_T, mar.encode_context(x_C, y_C, y_mask), y_T, y_T_mask)
+    assert m.shape == (4, 3, mar.out_dim)
+    kls = []
+    for j in range(3):
+        torch.manual_seed(0)  # the same noise for z (one draw of (S, dz) against S draws of (1, dz): compare r_T)
+        m_j, kl_j = mar(x_T[:, j], mar.encode_context(x_C[j], y_C, y_mask), y_T, y_T_mask)
+        torch.testing.assert_close(m[:, j, :HIDDEN], m_j[:, :HIDDEN], rtol=1e-5, atol=1e-6)
+        kls.append(kl_j)
+    if stochastic:
+        torch.testing.assert_close(kl, sum(kls), rtol=1e-5, atol=1e-6)
+    mar.eval()
+    memory = mar.encode_context(x_C, y_C, y_mask)
+    for j in range(3):  # MARMemory.at(j): set j alone, as predict_action reads it at decoded position j
+        torch.testing.assert_close(mar(x_T[:, j], memory.at(j))[0], mar(x_T, memory)[0][:, j], rtol=1e-5, atol=1e-6)
+
+
+def test_attention_weights_are_the_softmax_that_weighs_the_values():
+    """AttentionBlock.weights writes out the softmax that scaled_dot_product_attention applies: weights @ v is the
+    attention's output, each row sums to 1 and a masked pair gets none; MAR.attention averages them over heads."""
+    mar = make_mar(False).eval()
+    x_C, y_C, y_mask = context(7, 7)
+    set_mask = torch.tensor([True] * 5 + [False] * 2)
+    memory = mar.encode_context(x_C, y_C, y_mask, set_mask)
+    block = mar.deterministic.cross_attn
+    query = mar.deterministic.key_query_mlp(queries(4)[None])  # (1, 4, C)
+    w = block.weights(query, memory.k, memory.set_mask)  # (1, nh, 4, Nc)
+    q = block._heads(block.q_proj(query))
+    want = torch.nn.functional.scaled_dot_product_attention(q, memory.k, memory.v, attn_mask=memory.set_mask[:, None, None])
+    torch.testing.assert_close(w @ memory.v, want, rtol=1e-5, atol=1e-6)
+    a = mar.attention(queries(4), memory)  # (B, Nc)
+    assert a.shape == (4, 7) and torch.all(a[:, 5:] == 0)
+    torch.testing.assert_close(a.sum(1), torch.ones(4))
+    assert (a[:, :5] - 0.2).abs().max() > 1e-4  # not uniform over the 5 real pairs, even at initialisation

@@ -1,5 +1,6 @@
 """metavla.py against the reference implementations (transformers' Llama, timm's ViTs, OpenVLA's
 tokenizer arithmetic) on tiny random weights, plus the invariances and checkpoint round trips."""
+import copy
 import json
 import os
 import re
@@ -247,15 +248,17 @@ def test_plan_tokens_come_first_and_are_scored_apart(tiny):
     np.testing.assert_allclose(y[0, :7].numpy(), at.decode(at.encode(actions[0])), atol=1e-6)
 
 
-def test_training_logits_at_labelled_positions_only_give_the_same_loss_and_gradients():
+@pytest.mark.parametrize("reading", mv.MAR_READINGS)
+def test_training_logits_at_labelled_positions_only_give_the_same_loss_and_gradients(reading):
     """forward(all_logits=False), train.py's step: the LM head runs at the labelled positions only. Two prompts of
-    different lengths (right padding moves the labels), a plan and MAR's bias: the loss, every metric and every
-    gradient match the full-logits forward."""
+    different lengths (right padding moves the labels), a plan and MAR's bias (either reading): the loss, every
+    metric and every gradient match the full-logits forward."""
     torch.manual_seed(0)
-    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(plan_tokens=2, mar=True)).train()
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(plan_tokens=2, mar=True, mar_reading=reading)).train()
     with torch.no_grad():
         model.mar_head.weight.normal_()
-    model.set_context(torch.randn(5, 128), torch.rand(5, 14), torch.ones(5, 14, dtype=torch.bool))
+    x_C = torch.randn(5, 128) if reading == "once" else torch.randn(5, model.config.mar_sets, 128)
+    model.set_context(x_C, torch.rand(5, 14), torch.ones(5, 14, dtype=torch.bool))
     actions = np.random.default_rng(0).uniform(-1, 1, (2, 7))
     plans = np.array([[300, 400], [350, 17]])
     ids, mask, labels = model.tokenize(["open the drawer", "put the black bowl on the plate"], actions, plans=plans)
@@ -304,6 +307,69 @@ def mar_model(seed=0):
     actions = torch.rand(8, 14) * 2 - 1
     model.set_context(torch.randn(8, 128), actions, torch.ones(8, 14, dtype=torch.bool))
     return model
+
+
+def per_position_model(seed=0, scale=0.5):
+    """mar_model with MAR reading at each of the 2 + 7 decoded positions (plan, then action tokens)."""
+    torch.manual_seed(seed)
+    model = mv.MetaVLA(mv.MetaVLAConfig.tiny(mar=True, mar_reading="per-position", plan_tokens=2)).eval()
+    model.ordinal_action_rows()  # the greedy decoder then picks action bins, which differ by input
+    with torch.no_grad():
+        model.mar_head.weight.normal_(0, scale)
+    J = model.config.mar_sets
+    model.set_context(torch.randn(8, J, 128), torch.rand(8, 14) * 2 - 1, torch.ones(8, 14, dtype=torch.bool))
+    return model
+
+
+def test_per_position_reading_adds_each_positions_own_w_m_m_at_the_decoded_positions_only():
+    """The per-position reading: the logits at decoded position j move by W_m MAR(h_j; set j), the prompt's and
+    EOS's positions are the backbone's own, and the sets differ (so the positions get different vectors)."""
+    model = per_position_model()
+    assert model.config.mar_sets == 9
+    actions = np.random.default_rng(0).uniform(-1, 1, (2, 7))
+    ids, mask, labels = model.tokenize(["open the drawer", "put the black bowl on the plate"], actions,
+                                       plans=np.array([[300, 400], [350, 17]]))
+    px = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        out = model(px, ids, mask, labels)
+        full_labels = model.expand_mask(labels, mv.IGNORE_INDEX)
+        h = model.llm.hidden(model.embed(px, ids), model.expand_mask(mask, 1))
+        memory = model.context_memory()
+        plain = copy.deepcopy(model).without_mar()(px, ids, mask, labels).logits
+    query = (full_labels != mv.IGNORE_INDEX).long().argmax(1) - 1
+    for b in range(2):
+        moved = (out.logits[b] - plain[b]).abs().amax(-1) > 0  # (T',)
+        assert moved.nonzero()[:, 0].tolist() == list(range(int(query[b]), int(query[b]) + 9))  # not EOS's
+        for j in (0, 4, 8):
+            t = int(query[b]) + j
+            want = model.mar_head(model.mar(h[b, t][None], memory.at(j))[0])[0]
+            torch.testing.assert_close(out.logits[b, t] - plain[b, t], want, rtol=1e-4, atol=1e-5)
+
+
+def test_per_position_decoding_is_the_forward_pass_on_its_own_tokens(tiny):
+    """predict_action with the per-position reading reads set j at decoded position j, through the KV cache: each
+    token it picks is the argmax of the training forward pass (all positions at once) at that position, given the
+    tokens it picked before."""
+    model = per_position_model(seed=1, scale=0.03)  # W_m m small enough that the chosen bins vary
+    model.dataset_statistics = tiny.dataset_statistics  # q01 -1, q99 1: the actions come back as bin centres
+    images = np.random.default_rng(0).integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    instructions = ["put the bowl on the plate", "open the top drawer of the cabinet"]
+    action, plan = model.predict_action(images, instructions, return_plan=True)
+    ids, mask, labels = model.tokenize(instructions, action, plans=plan)  # [prompt, plan, action, EOS]
+    with torch.no_grad():
+        logits = model(model.preprocess(images), ids, mask, labels).logits
+    full_labels = model.expand_mask(labels, mv.IGNORE_INDEX)
+    for b in range(2):
+        query = int((full_labels[b] != mv.IGNORE_INDEX).long().argmax()) - 1
+        chosen = full_labels[b, query + 1:query + 10]  # the 9 tokens the decoder picked
+        assert len(set(chosen.tolist())) > 3  # bins that differ, so a position read from the wrong set would show
+        assert torch.equal(logits[b, query:query + 9].argmax(-1), chosen)
+
+
+def test_set_context_refuses_features_of_the_other_reading():
+    model = per_position_model()
+    with pytest.raises(ValueError, match=r"x_C of shape \(8, 128\), expected \(Nc, 9, 128\) for MAR's per-position"):
+        model.set_context(torch.randn(8, 128), torch.rand(8, 14), torch.ones(8, 14, dtype=torch.bool))
 
 
 def test_without_mar_gives_exactly_the_logits_of_the_same_weights_without_mar():

@@ -21,7 +21,8 @@ def toy(tmp_path_factory):
 
 def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, capsys, monkeypatch):
     out = tmp_path / "table"
-    argv = ["--seeds", "7", "--rows", "sft,metavla", "--out", str(out), "--data", str(toy), *FAST]
+    argv = ["--seeds", "7", "--rows", "sft,metavla", "--out", str(out), "--data", str(toy), "--curve-points", "2",
+            "--curve-trials", "1", *FAST]
     assert table1.main(argv) == 0
     lines = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     assert [(r["row"], r["recipe"], r["seed"], r["steps"]) for r in lines] == [("sft", "sft", 7, 2), ("metavla", "metavla", 7, 2)]
@@ -34,6 +35,9 @@ def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, cap
     table = (out / "table1.md").read_text()
     assert "| SFT-4LIBERO (76.2) |" in table and "evaluated with --mar off" in table
     assert "evaluated with --context shuffled" in table and (out / "table1.png").stat().st_size > 0
+    for r in lines:  # success against steps: --curve-points 2 of 2 steps
+        assert [p["step"] for p in r["curve"]] == [1, 2] and all(p["trials"] == 1 for p in r["curve"])
+    assert "| row | step 1 | step 2 |" in table and (out / "steps.png").stat().st_size > 0
     capsys.readouterr()
 
     def no_training(*args, **kwargs):
@@ -48,6 +52,14 @@ def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, cap
     again = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     assert set(again[1]["ablations"]) == set(table1.ABLATIONS) and again[0] == sft
     assert "evaluated with --context redraw" in (out / "table1.md").read_text()
+    # a line of a curve row without its curve (trained before the curve was measured): trained again beside it,
+    # with the curve; training is deterministic, so it ends with the line's weights
+    monkeypatch.undo()
+    sft.pop("curve")
+    (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in (sft, again[1])))
+    assert table1.main(argv) == 0
+    last = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert [p["step"] for p in last[0]["curve"]] == [1, 2] and last[0]["curve_run_same_weights"] is True
 
 
 def test_an_interrupted_run_resumes_and_one_killed_before_its_first_save_starts_over(tmp_path, monkeypatch):

@@ -74,10 +74,13 @@ def metric_steps(out: Path) -> list:
     return [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
 
 
-@pytest.mark.parametrize("recipe,aux", [("sft", "none"), ("sft", "1single+1bimanual"), ("metavla", "none"),
-                                        ("metavla", "5single+1bimanual"), ("metavla-stochastic", "3single")])
-def test_each_recipe_trains_and_acts(toy, tmp_path, recipe, aux):
-    ckpt = run(toy, tmp_path, "--recipe", recipe, "--aux", aux, "--max-steps", "3")
+@pytest.mark.parametrize("recipe,aux,reading", [
+    ("sft", "none", "once"), ("sft", "1single+1bimanual", "once"), ("metavla", "none", "once"),
+    ("metavla", "5single+1bimanual", "once"), ("metavla-stochastic", "3single", "once"),
+    ("metavla", "1single+1bimanual", "per-position"), ("metavla-stochastic", "none", "per-position")])
+def test_each_recipe_trains_and_acts(toy, tmp_path, recipe, aux, reading):
+    more = [] if recipe == "sft" else ["--mar-reading", reading]
+    ckpt = run(toy, tmp_path, "--recipe", recipe, "--aux", aux, "--max-steps", "3", *more)
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3] and all(r["loss"] > 0 for r in rows)
     assert ("kl" in rows[0]) == (recipe == "metavla-stochastic")
@@ -86,7 +89,9 @@ def test_each_recipe_trains_and_acts(toy, tmp_path, recipe, aux):
     assert (model.mar is not None) == (recipe != "sft")
     if model.mar is not None:  # the memory travels with the checkpoint: b_C from each context task
         n_tasks = 4 + len(toy_world.aux_tasks(aux))
-        assert model.context[0].shape == (2 * n_tasks, model.config.llm.hidden)
+        positions = () if reading == "once" else (5 + 7,)  # per position: the plan's 5 tokens and the action's 7
+        assert model.config.mar_reading == reading
+        assert model.context[0].shape == (2 * n_tasks, *positions, model.config.llm.hidden)
     assert set(model.dataset_statistics) >= set(toy_world.TOY_SUITES)
     bench = toy_world.toy_benchmark("toy_goal")
     env = bench.make_env(0)
@@ -111,16 +116,18 @@ def test_each_ablation_targets_one_suite(toy, tmp_path):
     assert set(bank.next_batch().datasets) == {"toy_goal"}
 
 
-def assert_same_run(straight: Path, split: Path):
+def assert_same_run(straight: Path, split: Path, differ=("out",)):
     """Two checkpoints of the same run: the weights, the context memory, and in train_state.pt the optimiser's
-    moments, both banks' positions, the RNG states and the context draw, all bit for bit."""
+    moments, both banks' positions, the RNG states and the context draw, all bit for bit; of the flags, all but
+    `differ`."""
     a, b = weights(straight), weights(split)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     memory = [loading.load_tensors(c / "context_memory.safetensors") for c in (straight, split)]
     assert_same(*memory, "context_memory")
     states = [torch.load(c / "train_state.pt", weights_only=False) for c in (straight, split)]
     for state in states:
-        state["train_config"].pop("out")  # the one difference: each run's own directory
+        for flag in differ:  # each run's own directory, and what is allowed to differ
+            state["train_config"].pop(flag)
     assert states[0]["optimizer"]["state"] and states[0]["context_bank"] is not None
     assert_same(*states)
 
@@ -132,6 +139,22 @@ def test_resume_ends_with_the_weights_of_an_uninterrupted_run(toy, tmp_path):
     assert train.main(["--resume", str(tmp_path / "split"), "--max-steps", "8"]) == 0
     assert_same_run(straight, tmp_path / "split" / "checkpoint")
     assert metric_steps(tmp_path / "split") == list(range(1, 9))
+
+
+def test_success_against_steps_leaves_the_run_as_it_is(toy, tmp_path):
+    """--eval-every 2: closed-loop success at steps 2 and 4 in curve.jsonl (their episodes beside it), and the run
+    ends with the weights, memory, optimiser, banks and RNG of the same run without it."""
+    flags = ["--recipe", "metavla", "--K", "3", "--seed", "3", "--each", "toy_goal", "--max-steps", "4"]
+    straight = run(toy, tmp_path / "straight", *flags)
+    curved = run(toy, tmp_path / "curved", *flags, "--eval-every", "2", "--curve-trials", "1")
+    assert_same_run(straight, curved, differ=("out", "eval_every", "curve_trials"))
+    rows = loading.read_jsonl(tmp_path / "curved" / train.CURVE)
+    assert [r["step"] for r in rows] == [2, 4] and all(r["trials"] == 1 for r in rows)
+    assert all(0 <= r["success_rate"] <= 1 and set(r["per_suite"]) == {"toy_goal"} for r in rows)
+    for step in (2, 4):
+        episodes = loading.read_jsonl(tmp_path / "curved" / "curve" / f"step{step}.jsonl")
+        assert len(episodes) == len(toy_world.SUITES["toy_goal"])  # one trial of each task
+    assert not (tmp_path / "curved" / "curve" / "checkpoint").exists()  # the point's weights are not kept
 
 
 class Killed(BaseException):
