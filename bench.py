@@ -639,7 +639,7 @@ def train_step_fn(model: mv.MetaVLA, batch: int, seed: int = 0):
     instructions = [INSTRUCTION] * batch
     actions = rng.uniform(-1, 1, (batch, ACTION_DIM)).astype(np.float32)
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3, weight_decay=0.01,
-                                  fused=True)  # train.adamw's
+                                  fused=True)  # loop.adamw's
     generator = torch.Generator().manual_seed(seed)
     model.train()
 

@@ -32,6 +32,7 @@ import torch
 
 import evaluate
 import loading
+import toy_curriculum
 import toy_world
 import train
 
@@ -348,21 +349,176 @@ def chart(lines: list, png: Path) -> None:
     plt.close(fig)
 
 
+# ----------------------------------------------------------------------------------------------------
+# What MAR attends to: its cross-attention's weights over the context pairs, grouped by each pair's task
+#
+# If MAR retrieves related demonstrations, a target frame's attention gathers on the pairs of its own task (or
+# suite) well above their share of the memory; if it spreads its attention evenly, each group gets its share.
+
+GROUPS = ("same task", "same suite", "other suites", "auxiliary")
+ATTENTION_BATCHES = 8  # target-bank batches (of the run's batch size) whose frames are averaged: 256 in the tiny run
+
+
+def pair_groups(frames, pairs, aux: set) -> torch.Tensor:
+    """frames, pairs: data.Batch -> (F, Nc) the index in GROUPS of each pair for each frame."""
+    def one(ds, task, pair_ds, pair_task):
+        if pair_ds in aux:
+            return 3
+        return 0 if (pair_ds, pair_task) == (ds, task) else 1 if pair_ds == ds else 2
+    return torch.tensor([[one(d, t, pd, pt) for pd, pt in zip(pairs.datasets, pairs.tasks)]
+                         for d, t in zip(frames.datasets, frames.tasks)])
+
+
+@torch.no_grad()
+def attention_weights(model, frames, plans) -> torch.Tensor:
+    """(F, Nc): each frame's cross-attention over the memory's pairs, averaged over heads (and, with the
+    per-position reading, over the decoded positions), its query computed as in training."""
+    x = model.context_features(frames.images, frames.instructions, frames.actions, frames.action_mask,
+                               toy_curriculum.batch_plans(plans, frames) if model.config.mar_sets > 1 else None)
+    w = model.mar.attention(x, model.context_memory())
+    return w.mean(1) if w.dim() == 3 else w
+
+
+def group_shares(weights: torch.Tensor, groups: torch.Tensor) -> dict:
+    """{group: the attention on its pairs, summed over them and averaged over frames}."""
+    return {g: round(float((weights * (groups == i)).sum(1).mean()), 4) for i, g in enumerate(GROUPS)}
+
+
+def measure_attention(args, train_flags, line: dict) -> dict:
+    """A MetaVLA line's attention at step 0 (the run rebuilt as it started: the same seed, stage-0 tower and
+    first context draw) and after training (its checkpoint and the memory it acts with), over the same target
+    frames; with the shares a uniform attention would give, and a few frames' weights pair by pair."""
+    import tempfile
+
+    vision_from = Path(line["vision_from"]) if line.get("vision_from") else None
+    with tempfile.TemporaryDirectory() as tmp:
+        run = train.start_run(run_argv(args, line["row"], line["seed"], Path(tmp) / "run", train_flags, vision_from))
+        run.metrics_file.close()
+    bank, aux = run.context_bank, set(run.context_bank.datasets) - set(run.suites)
+    frames = [run.target_bank.next_batch() for _ in range(ATTENTION_BATCHES)]
+    stages = {}
+    ckpt = Path(line["checkpoint"])
+    for stage in ("step 0", "trained"):
+        if stage == "step 0":
+            model, draw = run.model.eval(), bank.state_dict()  # training's first draw
+            train.refresh_context(model, bank, run.plans)
+        else:
+            model = train.mv.MetaVLA.from_pretrained(ckpt).eval()
+            draw = torch.load(ckpt / "train_state.pt", weights_only=False)["last_draw"]  # the memory it acts with
+        bank.load_state_dict(draw)
+        pairs = bank.draw()  # the memory's pairs, in its order
+        w = torch.cat([attention_weights(model, f, run.plans) for f in frames])
+        g = torch.cat([pair_groups(f, pairs, aux) for f in frames])
+        stages[stage] = (w, g)
+    w, g = stages["trained"]
+    picked = []  # one frame of each suite, for the picture
+    flat = [(ds, task, text) for f in frames for ds, task, text in zip(f.datasets, f.tasks, f.instructions)]
+    for suite in SUITES:
+        i = next((i for i, (ds, _, _) in enumerate(flat) if ds == suite), None)
+        if i is not None:
+            picked.append({"suite": suite, "task": flat[i][1], "instruction": flat[i][2], "groups": g[i].tolist(),
+                           **{stage: [round(float(v), 5) for v in sw[i]] for stage, (sw, _) in stages.items()}})
+    return {"row": line["row"], "seed": line["seed"], "frames": len(w), "pairs": w.shape[1],
+            "uniform": group_shares(torch.full_like(w, 1 / w.shape[1]), g),
+            **{stage: group_shares(sw, sg) for stage, (sw, sg) in stages.items()}, "picture": picked}
+
+
+def run_attention(args, train_flags, lines: list) -> list:
+    """attention.jsonl: measure_attention of every MetaVLA line it lacks (resumable as results.jsonl)."""
+    path = Path(args.out) / "attention.jsonl"
+    done = {(a["row"], a["seed"]): a for a in (loading.read_jsonl(path, TableError) if path.exists() else [])}
+    for line in lines:
+        if line["recipe"] != "sft" and (line["row"], line["seed"]) not in done:
+            print(f"table1: {line['row']}, seed {line['seed']}: MAR's attention at step 0 and trained", file=sys.stderr)
+            done[(line["row"], line["seed"])] = measure_attention(args, train_flags, line)
+            write_results(path, done)
+    return [done[k] for k in done if k in {(line["row"], line["seed"]) for line in lines}]
+
+
+def attention_table(measured: list) -> list:
+    """Markdown lines: per MetaVLA row, the attention share of each group (mean over seeds) against uniform."""
+    text = ["| row | attention | " + " | ".join(GROUPS) + " |", "|" + " --- |" * (len(GROUPS) + 2)]
+    for name in dict.fromkeys(a["row"] for a in measured):
+        mine = [a for a in measured if a["row"] == name]
+        for stage, label in (("uniform", "spread evenly"), ("step 0", "at step 0"), ("trained", "trained")):
+            cells = [f"{100 * statistics.mean(a[stage][g] for a in mine):.1f}" for g in GROUPS]
+            text.append(f"| {name} | {label} | " + " | ".join(cells) + " |")
+    text += ["", f"Share of MAR's cross-attention (%) on the context pairs of the frame's own task, of other tasks of "
+             f"its suite, of the other suites and of the auxiliary tasks; {measured[0]['frames']} target frames, mean "
+             "over the seeds; 'spread evenly' is each group's share of the pairs."]
+    return text
+
+
+def attention_chart(measured: list, png: Path) -> None:
+    """Top: four target frames (one per suite) of one run, the trained attention over each context pair (bars,
+    coloured by group) and the step-0 attention (black line). Bottom: each group's share, per MetaVLA row."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = next((a for a in measured if a["row"] == "metavla+aux"), measured[0])
+    frames = shown["picture"]
+    fig = plt.figure(figsize=(16, 7.5))
+    grid = fig.add_gridspec(2, max(len(frames), 1), height_ratios=[1, 1])
+    for k, frame in enumerate(frames):
+        ax = fig.add_subplot(grid[0, k])
+        order = sorted(range(len(frame["groups"])), key=lambda i: frame["groups"][i])
+        xs = range(len(order))
+        ax.bar(xs, [frame["trained"][i] for i in order], width=1.0,
+               color=[f"C{frame['groups'][i]}" for i in order])
+        ax.plot(xs, [frame["step 0"][i] for i in order], color="black", lw=0.8)
+        ax.set_title(f"{frame['suite']}: {frame['instruction'][:38]}", fontsize=8)
+        ax.set_xlabel("context pair (by group)", fontsize=8)
+        if k == 0:
+            ax.set_ylabel("attention weight")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=f"C{i}") for i in range(len(GROUPS))]
+    fig.legend(handles + [plt.Line2D([0], [0], color="black", lw=0.8)], [*GROUPS, "step 0"], loc="upper right",
+               fontsize=8, ncol=5)
+    ax = fig.add_subplot(grid[1, :])
+    rows = list(dict.fromkeys(a["row"] for a in measured))
+    stages = (("uniform", "even"), ("step 0", "step 0"), ("trained", "trained"))
+    ticks, labels = [], []
+    for i, name in enumerate(rows):  # per row: three stacked bars, each the groups' shares (mean over seeds)
+        mine = [a for a in measured if a["row"] == name]
+        for j, (stage, label) in enumerate(stages):
+            x, bottom = i * 4 + j, 0.0
+            for k, g in enumerate(GROUPS):
+                share = 100 * statistics.mean(a[stage][g] for a in mine)
+                ax.bar(x, share, 0.9, bottom=bottom, color=f"C{k}")
+                bottom += share
+            ticks.append(x)
+            labels.append(f"{label}\n{name}" if j == 1 else label)
+    ax.set_xticks(ticks, labels, fontsize=8)
+    ax.set_ylabel("share of the attention (%)")
+    ax.set_title("Where the attention goes, by group: spread evenly (each group's share of the pairs), at step 0, "
+                 "trained (mean over seeds)", fontsize=9)
+    fig.suptitle(f"What MAR attends to ({shown['row']}, seed {shown['seed']} above; every MetaVLA row below)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     try:
         args, train_flags = parse_args(argv)
         lines = run_table(args, train_flags)
+        attention = run_attention(args, train_flags, lines)
     except TableError as e:
         sys.stderr.write(f"table1.py: error: {e}\n")
         return 2
     out = Path(args.out)
-    (out / "table1.md").write_text(markdown(lines))
+    text = markdown(lines) + ("\n" + "\n".join(attention_table(attention)) + "\n" if attention else "")
+    (out / "table1.md").write_text(text)
     chart(lines, out / "table1.png")
     written = [out / "results.jsonl", out / "table1.md", out / "table1.png"]
     if curves_of(lines):
         steps_chart(lines, out / "steps.png")
         written.append(out / "steps.png")
-    print(markdown(lines))
+    if attention:
+        attention_chart(attention, out / "attention.png")
+        written += [out / "attention.jsonl", out / "attention.png"]
+    print(text)
     print("\n".join(map(str, written)), file=sys.stderr)
     return 0
 

@@ -13,15 +13,17 @@ One step (docs/design.md, "One training step"):
      plan's CE with --plan-tokens);
   5. AdamW at a constant learning rate, no clipping (OpenVLA's finetune.py); `--cooldown c` takes the lr
      linearly to 0 over the last c of the steps, of stages 0 and 1 as of the VLA loop (the tiny run's 0.25).
+The loop is loop.run, the skeleton that the toy curriculum's stages 0 and 1 share.
 
 Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
 the paper's default; auxiliary tasks enter the *context bank* only), `metavla-stochastic` (+ latent path).
-A tiny run reads text in word pieces (`text_tokenizer`, each object kind's name one piece); before step 1,
-stage 0 pre-trains the vision tower on the toy world's state (which patch each thing is in, where it is) and
-freezes it (`--vision-steps`, `--freeze-vision`), the stand-in for OpenVLA's pre-trained towers; at every step
-the decoder first names its plan, where the gripper is, the kind of object it heads for and where that is, then
-the action (`--plan-tokens 5`, section "Plans"). Stage 1 (`--ground-steps`, for models without plan tokens)
-asks where to go before the VLA steps instead. The step computes the LM head only where a label is
+A tiny run needs what a released model brings along, its toy curriculum (toy_curriculum.py): it reads text in
+word pieces (each object kind's name one piece); before step 1, stage 0 pre-trains the vision tower on the toy
+world's state (which patch each thing is in, where it is) and freezes it (`--vision-steps`, `--freeze-vision`),
+the stand-in for OpenVLA's pre-trained towers; at every step the decoder first names its plan, where the gripper
+is, the kind of object it heads for and where that is, then the action (`--plan-tokens 5`). Stage 1
+(`--ground-steps`, for models without plan tokens) asks where to go before the VLA steps instead. The step
+computes the LM head only where a label is
 (`MetaVLA.forward(all_logits=False)`), and the tiny run's closed loop steps a suite's episodes together.
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
@@ -34,7 +36,6 @@ and a non-finite loss or weight ends the run without saving.
 from __future__ import annotations
 
 import argparse
-import collections
 import contextlib
 import dataclasses
 import json
@@ -46,17 +47,17 @@ import sys
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 import data
 import evaluate
 import loading
+import loop
 import metavla as mv
+import toy_curriculum
 import toy_world
 
 RECIPES = ("sft", "metavla", "metavla-stochastic")
@@ -94,7 +95,7 @@ class TrainConfig:
     vision_from: str = ""  # stage 0's tower from an earlier run's vision_tower.safetensors instead of training it again
     freeze_vision: bool = False  # keep the vision tower(s) fixed while the VLA trains
     ground_steps: int = 0  # stage 1, toy world only: the decoder answers "where should the gripper go?" (0 = none)
-    plan_tokens: int = 0  # toy world only: before each action the decoder names its plan, PLAN_LAYOUTS[n] (5: gripper
+    plan_tokens: int = 0  # toy world only: before each action the decoder names its plan, toy_curriculum.PLAN_LAYOUTS[n] (5: gripper
     # x, y, the kind of object it heads for, that object's x, y); 0 = the action alone, as OpenVLA
     filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (OpenVLA regenerate_libero_dataset.py)
     seed: int = 7
@@ -134,8 +135,9 @@ class TrainConfig:
             raise ValueError(f"--target-sampling must be one of {', '.join(data.TARGET_SAMPLING)}, got {self.target_sampling!r}")
         if self.full_data and self.uses_mar:
             raise ValueError(f"--full-data is for --recipe sft: {self.recipe} holds out its context split by design")
-        if self.plan_tokens not in (0, *PLAN_LAYOUTS):
-            raise ValueError("--plan-tokens must be 0 (none), " + ", ".join(f"{n} ({what})" for n, what in PLAN_LAYOUTS.items())
+        if self.plan_tokens not in (0, *toy_curriculum.PLAN_LAYOUTS):
+            raise ValueError("--plan-tokens must be 0 (none), " + ", ".join(
+                f"{n} ({what})" for n, what in toy_curriculum.PLAN_LAYOUTS.items())
                              + f"; got {self.plan_tokens}")
         if self.plan_tokens and self.ground_steps:
             raise ValueError(f"--ground-steps {self.ground_steps} with --plan-tokens {self.plan_tokens}: stage 1 asks what the "
@@ -173,9 +175,9 @@ class TrainError(ValueError):
     """A bad flag combination or missing input; train.py prints it as one line and exits non-zero."""
 
 
-# train.py's own errors, each printed as one line by `main`: this file's, the data's, a checkpoint's, and the
-# closing evaluation's
-ERRORS = (TrainError, data.DataError, loading.CheckpointError, evaluate.EvalError)
+# train.py's own errors, each printed as one line by `main`: this file's, the toy curriculum's, the data's, a
+# checkpoint's, and the closing evaluation's
+ERRORS = (TrainError, toy_curriculum.CurriculumError, data.DataError, loading.CheckpointError, evaluate.EvalError)
 
 
 @contextlib.contextmanager
@@ -248,7 +250,7 @@ def flag_help() -> dict:
         "freeze_vision": "keep the vision towers fixed while the VLA trains",
         "ground_steps": "stage 1 (toy world only): steps of 'where should the gripper go?' questions (0 = none)",
         "plan_tokens": "toy world only: tokens of a plan named before each action: 0 (none), "
-                       + ", ".join(f"{n} ({what})" for n, what in PLAN_LAYOUTS.items()),
+                       + ", ".join(f"{n} ({what})" for n, what in toy_curriculum.PLAN_LAYOUTS.items()),
         "filter_noops": "drop OpenVLA's no-op actions while reading the target suites",
         "seed": "seed of the weights, the banks, the splits and the augmentation",
         "save_every": "save a resumable checkpoint every N steps (0 = only at the end)",
@@ -281,13 +283,10 @@ def _add_flag(p, name, type_name, text, default, tiny_default=None):
         p.add_argument(flag, type=kind, default=None, help=help)
 
 
-# 3 specials + 256 bytes + 30 kind names and HERE_PIECE (section "Plans") + the prompt templates' fixed parts
-# (template_pieces) + merges: every word of the toy instructions is one piece, each kind's name too (431 suffice)
-TINY_TEXT_VOCAB = 512
 # The tiny run's tower is pre-trained (stage 0) and then frozen. No image augmentation: the frozen tower reports
 # absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
 # zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). The decoder names its plan
-# before each action (plan_tokens, section "Plans"); stage 1 is off, as it asks the same. The lr cools down to 0
+# before each action (plan_tokens; toy_curriculum.py, "Plans"); stage 1 is off, as it asks the same. The lr cools down to 0
 # over the last quarter of each stage: OpenVLA keeps its lr constant, but the tiny run stops far from converged
 # (3000 x 32 samples: 1.01 passes over its 94,810 target frames), and the cooldown lowers the loss it stops at.
 # The step counts fit the run in about ten minutes on two CPU cores, with a margin; the figures that chose them
@@ -403,34 +402,6 @@ def statistics(suites: dict, aux: dict) -> dict:
 # Model
 
 
-def text_tokenizer(suites: dict, aux: dict) -> mv.SentencePieceTokenizer:
-    """The tiny model's tokenizer: SentencePiece (Llama-2's settings) trained on the prompts of the run's own
-    instructions and on stage 1's questions about them (GROUND_PROMPT, below), which come out as whole-word pieces;
-    other text still encodes, through byte fallback.
-
-    Bytes would make a toy prompt about 90 tokens, against 11 here, and each training step dearer in proportion:
-    in the same minutes a run would see fewer samples (docs/tiny_run.md has the measured steps).
-
-    The text is OpenVLA's prompt, word for word; only the pieces are ours. The words around the instruction are
-    the same in every prompt, so each template's two fixed parts are one piece each (`template_pieces`): the
-    prompt is [BOS, "In: What action should the robot take to", instruction words, "?\nOut:", " "], 11 pieces
-    for a typical toy instruction rather than 22, and a batch's sequence 45 tokens rather than 56."""
-    instructions = {e.instruction.lower() for ds in [*suites.values(), *aux.values()] for e in ds.episodes}
-    templates = (mv.PROMPT, GROUND_PROMPT)
-    prompts = [template.format(text) for text in sorted(instructions) for template in templates]
-    lines = [line for prompt in prompts for line in prompt.split("\n")]
-    symbols = [kind_piece(k.name) for k in toy_world.KINDS] + [HERE_PIECE]  # each kind's name one piece (Plans)
-    symbols += list(dict.fromkeys(piece for template in templates for piece in template_pieces(template)))
-    return mv.SentencePieceTokenizer(mv.train_sentencepiece(lines, TINY_TEXT_VOCAB, symbols))
-
-
-def template_pieces(template: str) -> tuple[str, str]:
-    """A prompt template's text before and after the instruction, as SentencePiece writes them as pieces
-    (spaces as U+2581, the dummy prefix in front): PROMPT -> ("\u2581In:\u2581What...\u2581to", "?\nOut:")."""
-    head, tail = template.split("{}")
-    return "\u2581" + head.strip().replace(" ", "\u2581"), tail
-
-
 def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer=None) -> mv.MetaVLA:
     """--init's checkpoint, or (--tiny) a fresh tiny model reading text with `tokenizer` (text_tokenizer)."""
     if cfg.init:
@@ -459,40 +430,15 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
     return model
 
 
-def adamw(params: list, cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW at --lr (OpenVLA vla-scripts/finetune.py; each loop sets its step's lr, `lr_at`) in torch's fused kernel: the
-    same update rule in one pass over all tensors, not a dozen small ops per tensor (equal up to float rounding;
-    the tiny VLA step's optimiser took 7.0 ms, now 2.4 ms, 2 CPU threads)."""
-    return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
-
-
-def lr_at(cfg: TrainConfig, step: int, steps: int | None = None) -> float:
-    """The lr at `step` of a loop of `steps` (the VLA loop's --max-steps by default; stages 0 and 1 pass their
-    own): constant (OpenVLA), or with --cooldown c constant until the last c of the steps, then linearly down
-    to 0 (the cooldown of a warmup-stable-decay schedule)."""
-    steps = cfg.max_steps if steps is None else steps
-    start = steps * (1.0 - cfg.cooldown)
-    if step < start:
-        return cfg.lr
-    return cfg.lr * (steps - step) / (steps - start)
-
-
-def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> float:
-    """Every parameter group steps at `lr`; returns it (the VLA loop logs it)."""
-    for group in optimizer.param_groups:
-        group["lr"] = lr
-    return lr
-
-
 @torch.no_grad()
 def refresh_context(model: mv.MetaVLA, bank, plans: dict | None = None, chunk: int = 64) -> dict:
     """Encode the bank's next draw with the current backbone: x_C (Nc, C) (per-position reading: (Nc, J, C))
-    and y_C (Nc, 14) + mask. `plans`: the plan labels per dataset (plan_labels), which the per-position reading
+    and y_C (Nc, 14) + mask. `plans`: the plan labels per dataset (run_plans), which the per-position reading
     gives the context frames as input. Returns the bank's state from before the draw, so that the same draw can
     be encoded again."""
     before = bank.state_dict()
     batch = bank.draw()
-    frame_plans = batch_plans(plans, batch) if model.config.mar_sets > 1 else None  # read once: the prompt alone
+    frame_plans = toy_curriculum.batch_plans(plans, batch) if model.config.mar_sets > 1 else None  # read once: the prompt alone
     was_training = model.training
     model.eval()
     x_C = torch.cat([model.context_features(batch.images[i:i + chunk], batch.instructions[i:i + chunk],
@@ -510,6 +456,19 @@ def refresh_context(model: mv.MetaVLA, bank, plans: dict | None = None, chunk: i
     return before
 
 
+def run_plans(cfg: TrainConfig, suites: dict, aux: dict, model: mv.MetaVLA) -> dict | None:
+    """The toy plan tokens' labels (toy_curriculum.plan_labels) of every dataset whose frames a step reads with
+    their plans: the TargetBank's (SFT: the auxiliary tasks too) and, with MAR's per-position reading, the context
+    bank's; None without plan tokens."""
+    if not cfg.plan_tokens:
+        return None
+    if model.config.mar_sets > 1:  # the context frames' plans are their input at the positions MAR reads
+        datasets = {**suites, **aux}
+    else:
+        datasets = {**target_suites(cfg, suites), **({} if cfg.uses_mar else aux)}
+    return toy_curriculum.plan_labels(model, cfg.plan_tokens, datasets)
+
+
 def fresh_context(model: mv.MetaVLA, run_dir: Path, data_dir: str | None, seed: int) -> None:
     """evaluate.py --context redraw: the memory from a draw of the run's context bank that training never made
     (the same context split; a draw index past the run's last), so a result does not hang on one draw of pairs.
@@ -523,272 +482,7 @@ def fresh_context(model: mv.MetaVLA, run_dir: Path, data_dir: str | None, seed: 
     suites, aux = load_suites(cfg, tiny=not cfg.data)
     _, bank = make_banks(cfg, suites, aux, 0, 1)
     bank.draws = cfg.max_steps // cfg.K + 1 + seed  # training drew 0 .. max_steps // K
-    refresh_context(model, bank, plan_labels(cfg, suites, aux, model) if model.config.mar_sets > 1 else None)
-
-
-# ----------------------------------------------------------------------------------------------------
-# Stage 0 (toy world): pre-train the vision tower on the demos' states
-#
-# OpenVLA's towers arrive pre-trained (DINOv2, SigLIP). A tiny tower trained from scratch together with the
-# decoder collapses instead: after 600 steps on toy_goal the action loss with every image swapped for another
-# frame's equals the loss with the right images (docs/tiny_run.md, "Seeing"). The stand-in is a
-# short supervised stage on what the toy demos store besides the frames, the world's state. Per patch: which
-# things have their centre in it, where they are in table units, and the gripper's look
-# (toy_world.patch_targets). A linear head reads them off the patch features and is dropped afterwards; with
-# --freeze-vision the tower then stays as it is while the VLA trains on top of it.
-
-XY_WEIGHT = 10.0  # the position L1 (table units; 0.02 is 1.3 px) next to the BCE and CE terms (nats)
-
-
-def require_toy(suites: dict, flag: str) -> dict:
-    """{dataset: its toy suite}, or `flag` refused in one line when a dataset is not a toy one (train() asks
-    before any stage trains, in the order the stages run)."""
-    aux_tasks = {t.name for t in toy_world.SUITES[toy_world.TOY_AUX]}  # an auxiliary dataset is one task
-    found = {}
-    for name in suites:
-        suite = toy_world.TOY_AUX if name in aux_tasks else name
-        if suite not in toy_world.SUITES or name == toy_world.TOY_AUX:
-            raise TrainError(f"{flag}: {name} is not a toy-world dataset; stages 0 and 1 and the plan tokens learn from "
-                             "toy-world states (real models come pre-trained and emit actions alone: use --vision-steps 0 "
-                             "--plan-tokens 0)")
-        found[name] = suite
-    return found
-
-
-def vision_samples(suites: dict, flag: str = "--vision-steps") -> tuple:
-    """Every frame of the toy datasets (target suites, or auxiliary tasks) as (dataset, index, world of its task,
-    stored state), and the set of object kinds their scenes hold. `flag`: the stage that asks, named when a
-    dataset is not a toy one."""
-    samples, worlds, kinds = [], {}, set()
-    for name, suite in require_toy(suites, flag).items():
-        ds = suites[name]
-        tasks = {t.name: t for t in toy_world.SUITES[suite]}
-        first = 0
-        for episode in ds.episodes:
-            world = worlds.setdefault(episode.task, toy_world.ToyWorld(tasks[episode.task]))
-            states = ds.states(episode)  # (T, S)
-            samples += [(ds, first + t, world, state) for t, state in enumerate(states)]
-            first += len(states)
-            world.set_state(states[0])  # an episode keeps its objects
-            kinds.update(int(k) for k in world.kinds)
-    return samples, kinds
-
-
-def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: bool) -> dict:
-    """Stage 0: `cfg.vision_steps` AdamW steps (the VLA's --lr) on the per-patch targets of random frames of the
-    target suites, preprocessed as at evaluation. -> the last 50 steps' mean position errors, in frame pixels."""
-    from tqdm import tqdm
-
-    if len(model.towers) != 1:
-        raise TrainError(f"--vision-steps: stage 0 pre-trains a single tower (the tiny model's), not {len(model.towers)}")
-    samples, kinds = vision_samples(suites)
-    c, frame = model.config, next(iter(suites.values())).image_shape[0]
-    box = data.crop_boxes(1, train=False)[0].tolist() if c.center_crop else (0.0, 0.0, 1.0, 1.0)  # the evaluation-time crop
-    # Slots: the gripper and each kind these suites' scenes hold. Slots that are never present would only dilute
-    # the presence loss (BCE is a mean over slots): of all 31 slots, toy_goal's 6 would carry a fifth of it.
-    slots = [0] + [1 + k for k in sorted(kinds)]
-    grid, K = c.image_size // c.towers[0].patch_size, len(slots)
-    device = model.llm.lm_head.weight.device
-    head = nn.Linear(c.towers[0].dim, 3 * K + len(toy_world.LOOKS)).to(device)  # presence, x y, look per patch
-    optimizer = adamw(list(model.towers.parameters()) + list(head.parameters()), cfg)
-    generator = torch.Generator().manual_seed(cfg.seed)
-    t0, window = time.time(), collections.deque(maxlen=50)  # (loss, gripper px, object px) of recent steps
-    bar = tqdm(range(cfg.vision_steps), desc="stage 0: vision", disable=not show, dynamic_ncols=True)
-    for step in bar:
-        set_lr(optimizer, lr_at(cfg, step, cfg.vision_steps))
-        picks = [samples[i] for i in torch.randint(len(samples), (cfg.vision_batch_size,), generator=generator)]
-        images = np.stack([ds.load([i])[0][0] for ds, i, _, _ in picks])  # (B, H, W, 3) upright
-        targets = []
-        for _, _, world, state in picks:
-            world.set_state(state)
-            present, xy, look = toy_world.patch_targets(world, frame, grid, box)
-            targets.append((present[:, slots], xy[:, slots], look))
-        present, xy, look = (torch.as_tensor(np.stack(t)).to(device) for t in zip(*targets))  # (B, P, K) (B, P, K, 2) (B, P)
-        out = head(model.patch_features(model.preprocess(images)))  # (B, P, 3K + 3)
-        logits, xy_hat, look_logits = out[..., :K], out[..., K:3 * K].unflatten(-1, (K, 2)), out[..., 3 * K:]
-        err = (xy_hat - xy).abs() * present[..., None]  # (B, P, K, 2), only where a thing is
-        count = present.sum(1)  # (B, K): how many of each thing the frame shows (two bowls: 2)
-        shown = count > 0
-        # "Which patch is it in?", for each thing shown: a cross-entropy over the P patches (presence logits
-        # softmaxed across patches; two alike share the target). The per-patch BCE alone left most kinds' patches
-        # unfound: a rare kind is nearly as cheap "absent everywhere" as found (docs/tiny_run.md, "Seeing").
-        where = -(F.log_softmax(logits, dim=1) * present).sum(1) / count.clamp(min=1)  # (B, K)
-        loss = (F.binary_cross_entropy_with_logits(logits, present) + where[shown].mean()
-                + XY_WEIGHT * err.sum() / (2 * present.sum())
-                + F.cross_entropy(look_logits.flatten(0, 1), look.flatten(), ignore_index=mv.IGNORE_INDEX))
-        loss.backward()
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        found = present.gather(1, logits.detach().argmax(1, keepdim=True)).squeeze(1)[shown]  # argmax patch right?
-        pixels = err.detach() * frame  # table units -> frame px, mean per axis below
-        window.append((loss.item(), found.mean().item(), pixels[..., 0, :].sum().item() / (2 * present[..., 0].sum().item()),
-                       pixels[..., 1:, :].sum().item() / (2 * present[..., 1:].sum().item())))
-        if (step + 1) % 25 == 0:
-            _, found_share, gripper_px, object_px = np.mean(window, axis=0)
-            bar.set_postfix(loss=f"{loss.item():.3f}", found=f"{found_share:.0%}", gripper_px=f"{gripper_px:.2f}",
-                            object_px=f"{object_px:.2f}")
-    bar.close()
-    _, found_share, gripper_px, object_px = np.mean(window, axis=0)
-    return {"vision_steps": cfg.vision_steps, "vision_seconds": round(time.time() - t0, 1),
-            "vision_found": round(float(found_share), 3),
-            "vision_gripper_px": round(float(gripper_px), 2), "vision_object_px": round(float(object_px), 2)}
-
-
-# ----------------------------------------------------------------------------------------------------
-# Plans (toy world): where the gripper is, what it heads for and where that is, named before each action
-#
-# After stage 0 the policy saw, but outside toy_goal (one fixed layout) it did not find the object its
-# instruction names (docs/tiny_run.md, "Finding"). An action label says where
-# the target is only near it: farther away dx, dy saturate at +-1 and carry just the direction. Embodied
-# chain-of-thought training (Zawalski et al. 2024) has OpenVLA write grounded text before its action: the
-# gripper's position, the objects' boxes, the next move. Here the decoder writes, before the action tokens, the
-# gripper's x, y, the kind of object it heads for and that object's x, y (`--plan-tokens 5`); the action tokens
-# attend to them. Positions are action bins; the kind is the word piece of its name, the same piece the
-# instruction holds (text_tokenizer makes every kind's name one piece), so the token that asks "where is the
-# red box?" of the patches is the red box's own. Each frame's plan is a label for the position itself, also far
-# from the target. The kind as an action bin did no better than no kind: the ordinal rows make neighbouring
-# bins alike.
-
-HERE_PIECE = "<here>"  # the kind a plan names when the gripper's goal is where it already is (open first, or done)
-PLAN_LAYOUTS = {2: "target x, y", 4: "gripper x, y, target x, y", 5: "gripper x, y, kind, target x, y"}
-
-
-def kind_piece(name: str) -> str:
-    """A toy object kind's name as the one word piece the tiny tokenizer makes of it: 'red box' -> '\u2581red\u2581box'."""
-    return "\u2581" + name.replace(" ", "\u2581")
-
-
-class Plans(NamedTuple):
-    """One suite's plan labels, one row per frame (expert_plans)."""
-    gripper: np.ndarray  # (N, 2) the gripper's x, y, table units mapped to the bins' [-1, 1]
-    target: np.ndarray  # (N, 2) where it heads, the same units
-    kind: np.ndarray  # (N,) int64: the index in toy_world.KINDS of the object there, -1 when it stays where it is
-
-
-def expert_plans(suites: dict, flag: str) -> dict:
-    """{suite: Plans}: for every frame, the gripper's position and where the scripted expert heads from it
-    (toy_world.ToyExpert.plan: the object to pick up, or the destination of the one held), with that object's
-    kind; a bimanual task: its first arm's. The plan tokens' labels (plan_labels) and stage 1's answer (the
-    target). `flag` is named when a dataset is not a toy one."""
-    samples, _ = vision_samples(suites, flag)
-    plans = {name: Plans(np.zeros((len(ds), 2), np.float32), np.zeros((len(ds), 2), np.float32),
-                         np.zeros(len(ds), np.int64)) for name, ds in suites.items()}
-    for ds, index, world, state in samples:
-        world.set_state(state)
-        target, _, j = toy_world.ToyExpert.plan(world, 0)  # (2,) table units in [0, 1]
-        p = plans[ds.name]
-        p.gripper[index], p.target[index] = 2 * world.arm[0] - 1, 2 * target - 1
-        p.kind[index] = world.kinds[j] if j >= 0 else -1
-    return plans
-
-
-def plan_ids(model: mv.MetaVLA, plans: Plans, n: int) -> np.ndarray:  # -> (N, n) int64
-    """Frames' plans as the token ids the decoder writes (PLAN_LAYOUTS[n]): positions as action bins, the kind as
-    the word piece of its name (HERE_PIECE for none)."""
-    bins = model.action_tokenizer.encode  # (N, 2) in [-1, 1] -> (N, 2) action ids
-    if n == 2:
-        return bins(plans.target)
-    if n == 4:
-        return np.concatenate([bins(plans.gripper), bins(plans.target)], axis=1)
-    names = [kind_piece(k.name) for k in toy_world.KINDS] + [HERE_PIECE]  # kind -1 picks the last
-    sp = getattr(model.tokenizer, "sp", None)  # SentencePiece; a byte tokenizer has no word pieces
-    pieces = np.array([sp.piece_to_id(name) for name in names]) if sp else None
-    if pieces is None or np.any(pieces == sp.unk_id()):
-        raise TrainError("--plan-tokens 5 names object kinds by the tiny tokenizer's word pieces (train.text_tokenizer), "
-                         "which this model's tokenizer lacks; use --plan-tokens 4")
-    return np.concatenate([bins(plans.gripper), pieces[plans.kind][:, None], bins(plans.target)], axis=1)
-
-
-def plan_labels(cfg: TrainConfig, suites: dict, aux: dict, model: mv.MetaVLA) -> dict | None:
-    """{dataset: (N, n) token ids}: the plan tokens' labels for every dataset the TargetBank draws from (SFT: the
-    auxiliary tasks too; MAR's per-position reading: the context bank's too), or None without plan tokens."""
-    if not cfg.plan_tokens:
-        return None
-    if model.config.mar_sets > 1:  # the context frames' plans are their input at the positions MAR reads
-        targets = {**suites, **aux}
-    else:
-        targets = {**target_suites(cfg, suites), **({} if cfg.uses_mar else aux)}
-    return {name: plan_ids(model, p, cfg.plan_tokens) for name, p in expert_plans(targets, "--plan-tokens").items()}
-
-
-def batch_plans(plans: dict | None, batch) -> np.ndarray | None:  # -> (B, n) the batch's plan labels
-    return None if plans is None else np.stack([plans[n][i] for n, i in zip(batch.datasets, batch.indices)])
-
-
-# ----------------------------------------------------------------------------------------------------
-# Stage 1 (toy world, models without plan tokens): the decoder learns where the gripper should go
-#
-# The plan's question asked once, before the VLA steps, from the states stored with the demos: "where should the
-# gripper go to {instruction}?", answered with expert_plans' x, y. Its answers did not reach the policy as the plan
-# tokens' do (docs/tiny_run.md), so the tiny run uses the plan tokens instead.
-
-GROUND_PROMPT = "In: Where should the gripper go to {}?\nOut:"  # stage 1's question, in OpenVLA's prompt form
-
-
-def pretrain_grounding(model: mv.MetaVLA, suites: dict, cfg: TrainConfig, show: bool) -> dict:
-    """Stage 1: `cfg.ground_steps` AdamW steps (the VLA's --lr and batch size) teaching the decoder to answer
-    "In: Where should the gripper go to {instruction}?\nOut: " with a table position x, y as two action tokens
-    and EOS, on random frames of the target suites. The answer is where the scripted expert heads from that
-    frame (toy_world.ToyExpert.plan): the object to pick up, or the destination of the one held. MAR has no
-    context yet and is bypassed. -> the last 50 steps' mean position error, in frame pixels."""
-    from tqdm import tqdm
-
-    answers_of = {name: p.target for name, p in expert_plans(suites, "--ground-steps").items()}  # (N, 2) each
-    pool = [(name, i) for name, ds in suites.items() for i in range(len(ds))]  # every frame of every suite
-    trainable = [p for p in model.parameters() if p.requires_grad]
-    optimizer = adamw(trainable, cfg)
-    generator = torch.Generator().manual_seed(cfg.seed + 1)
-    device = model.llm.lm_head.weight.device
-    frame = next(iter(suites.values())).image_shape[0]
-    no_context = None if model.mar is None else torch.zeros(cfg.batch_size, model.mar.out_dim, device=device)  # m = 0
-    t0, window = time.time(), collections.deque(maxlen=50)
-    bar = tqdm(range(cfg.ground_steps), desc="stage 1: grounding", disable=not show, dynamic_ncols=True)
-    for step in bar:
-        set_lr(optimizer, lr_at(cfg, step, cfg.ground_steps))
-        picks = torch.randint(len(pool), (cfg.batch_size,), generator=generator).tolist()
-        images, questions, answers = [], [], []
-        for name, i in (pool[p] for p in picks):
-            image, instruction, _, _ = suites[name].load([i])
-            images.append(image[0])
-            questions.append(instruction[0])
-            answers.append(answers_of[name][i])
-        ids, mask, labels = model.tokenize(questions, np.stack(answers), template=GROUND_PROMPT)
-        out = model(model.preprocess(np.stack(images)), ids, mask, labels, mar_vector=no_context)  # (B, T, V) logits
-        out.loss.backward()
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        window.append(out.l1_loss.item() / 2 * frame)  # mean |error| of x, y in [-1, 1] -> table units -> px
-        if (step + 1) % 25 == 0:
-            bar.set_postfix(loss=f"{out.loss.item():.3f}", px=f"{np.mean(window):.2f}")
-    bar.close()
-    return {"ground_steps": cfg.ground_steps, "ground_seconds": round(time.time() - t0, 1),
-            "ground_px": round(float(np.mean(window)), 2)}
-
-
-def toy_curriculum(model: mv.MetaVLA, cfg: TrainConfig, suites: dict, rank: int) -> tuple[dict, dict | None]:
-    """What the tiny model needs before the paper's loop (docs/tiny_run.md): stage 0's tower (trained, or read
-    with --vision-from), frozen with --freeze-vision, then stage 1's grounding questions (the plan tokens' labels
-    come from `plan_labels`). -> (the stages' figures, stage 0's tower for --out, or None)."""
-    stages = {}  # their figures join the summary
-    vision_tower = None  # stage 0's tower, written into --out for --vision-from
-    if cfg.vision_from:
-        stages = {"vision_from": cfg.vision_from}
-    elif cfg.vision_steps:
-        stages = pretrain_vision(model, target_suites(cfg, suites), cfg, show=rank == 0)
-        if rank == 0:
-            print(f"stage 0: {cfg.vision_steps} vision steps in {stages['vision_seconds']:.0f} s; the tower finds the patch "
-                  f"of {stages['vision_found']:.0%} of the things shown and places the gripper within "
-                  f"{stages['vision_gripper_px']} px, objects within {stages['vision_object_px']} px (mean error per axis)",
-                  file=sys.stderr)
-        vision_tower = {k: v.detach().clone() for k, v in model.towers.state_dict().items()}
-    if cfg.freeze_vision:  # from here on (stage 1 and the VLA steps) the tower stays as stage 0 left it
-        model.towers.requires_grad_(False)
-    if cfg.ground_steps:
-        stages.update(pretrain_grounding(model, target_suites(cfg, suites), cfg, show=rank == 0))
-        if rank == 0:
-            print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder answers "
-                  f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
-    return stages, vision_tower
+    refresh_context(model, bank, run_plans(cfg, suites, aux, model) if model.config.mar_sets > 1 else None)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -1047,34 +741,33 @@ class Run:
 
 def train(argv=None) -> dict:
     """The paper's loop (sec. 3.2.3): every K steps the context bank gives MAR a new memory; every step a batch of
-    targets from the target bank, the loss of eq. (2), one AdamW step. `start_run` checks the input and builds
-    everything (data, banks, model, the toy curriculum, resume); `finish_run` saves and evaluates."""
-    from tqdm import tqdm
-
+    targets from the target bank, the loss of eq. (2), one AdamW step (loop.run). `start_run` checks the input and
+    builds everything (data, banks, model, the toy curriculum, resume); `finish_run` saves and evaluates."""
     r = start_run(argv)
     model, cfg = r.model, r.cfg
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=r.device.type == "cuda")
-    bar = tqdm(range(r.start, cfg.max_steps), initial=r.start, total=cfg.max_steps, disable=not r.is_main, dynamic_ncols=True)
-    r.t0 = time.time()
-    for step in bar:
-        if r.context_bank is not None and r.context_bank.due(step):
+
+    def step(i):
+        if r.context_bank is not None and r.context_bank.due(i):
             r.last_draw = refresh_context(model, r.context_bank, r.plans)  # every K steps: new pairs (x_C, y_C), new memory
-        lr = set_lr(r.optimizer, lr_at(cfg, step))
         batch = r.target_bank.next_batch()
         px = model.preprocess(batch.images, train=cfg.image_aug, generator=r.generator)
-        ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask, plans=batch_plans(r.plans, batch))
+        ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask,
+                                           plans=toy_curriculum.batch_plans(r.plans, batch))
         with autocast:
             result = r.net(px, ids, mask, labels, all_logits=False)  # loss: -eq. (2) per labelled token
-        r.check_loss(step, result.loss.item())
-        result.loss.backward()
-        r.optimizer.step()
-        r.optimizer.zero_grad(set_to_none=True)
-        r.log(step, result, lr, bar)
-        if cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.max_steps:
-            r.save(step + 1)
-        if cfg.eval_every and (step + 1) % cfg.eval_every == 0 and step + 1 < cfg.max_steps:
-            r.curve_point(step + 1)
-    bar.close()
+        r.check_loss(i, result.loss.item())
+        return result.loss, result
+
+    def after(i, result, lr, bar):
+        r.log(i, result, lr, bar)
+        if cfg.save_every and (i + 1) % cfg.save_every == 0 and i + 1 < cfg.max_steps:
+            r.save(i + 1)
+        if cfg.eval_every and (i + 1) % cfg.eval_every == 0 and i + 1 < cfg.max_steps:
+            r.curve_point(i + 1)
+
+    r.t0 = time.time()
+    loop.run(r.optimizer, cfg.max_steps, lambda i: loop.lr_at(cfg, i), step, after=after, start=r.start, show=r.is_main)
     return finish_run(r)
 
 
@@ -1143,15 +836,12 @@ def start_run(argv) -> Run:
         tokenizer = None
         if tiny and not cfg.init:  # a resumed run reads the text as its checkpoint does
             stored = Path(args.resume or "") / "checkpoint" / "tokenizer.model"
-            tokenizer = mv.SentencePieceTokenizer(stored) if resume else text_tokenizer(suites, aux)
+            tokenizer = mv.SentencePieceTokenizer(stored) if resume else toy_curriculum.text_tokenizer(suites, aux)
         model = build_model(cfg, tiny, overrides, device, tokenizer)  # same seed, so every rank starts from the same weights
         model.dataset_statistics = statistics(suites, aux)
-        # The toy-only parts, each refused by its flag in the order they run, before any of them trains.
-        if cfg.vision_steps and not resume:
-            require_toy(target_suites(cfg, suites), "--vision-steps")
-        if cfg.ground_steps and not resume:
-            require_toy(target_suites(cfg, suites), "--ground-steps")
-        plans = plan_labels(cfg, suites, aux, model)
+        if not resume:  # the toy-only stages, each refused by its flag in the order they run, before any trains
+            toy_curriculum.check(cfg, target_suites(cfg, suites))
+        plans = run_plans(cfg, suites, aux, model)
         if cfg.vision_from and not resume:
             load_vision_tower(model, Path(cfg.vision_from))
     if resume:  # the checkpoint holds what the curriculum made
@@ -1159,9 +849,9 @@ def start_run(argv) -> Run:
         if cfg.freeze_vision:
             model.towers.requires_grad_(False)
     else:
-        stages, vision_tower = toy_curriculum(model, cfg, suites, rank)
+        stages, vision_tower = toy_curriculum.before_training(model, cfg, target_suites(cfg, suites), show=rank == 0)
     trainable = [p for p in model.parameters() if p.requires_grad]
-    optimizer = adamw(trainable, cfg)
+    optimizer = loop.adamw(trainable, cfg)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
     start, last_draw = 0, None
     if resume:

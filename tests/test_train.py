@@ -20,6 +20,8 @@ import evaluate
 import loading
 import metavla as mv
 import openvla_fixture
+import loop
+import toy_curriculum
 import toy_world
 import train
 
@@ -199,7 +201,7 @@ def test_a_run_killed_in_its_save_resumes_exactly(toy, tmp_path, monkeypatch, po
 def test_lora_trains_only_adapters_and_mar(toy, tmp_path):
     ckpt = run(toy, tmp_path, "--recipe", "metavla", "--lora-rank", "4", "--max-steps", "2", "--lr", "1e-2")
     cfg = train.TrainConfig(recipe="metavla", lora_rank=4, seed=7, data=str(toy))
-    start = train.build_model(cfg, True, {}, "cpu", train.text_tokenizer(*train.load_suites(cfg, tiny=True))).state_dict()
+    start = train.build_model(cfg, True, {}, "cpu", toy_curriculum.text_tokenizer(*train.load_suites(cfg, tiny=True))).state_dict()
     end = weights(ckpt)
     assert start.keys() == end.keys()
     changed = {k for k in start if not torch.equal(start[k], end[k])}
@@ -240,14 +242,14 @@ def test_a_non_finite_loss_ends_the_run_at_its_step_without_a_save(toy, tmp_path
 def test_non_finite_weights_are_never_saved(toy, tmp_path, monkeypatch, capsys):
     """A finite loss whose update leaves a weight infinite (at the last step, so no later loss shows it): the
     run ends before its final save, naming the step and the tensor."""
-    adamw = train.adamw
+    adamw = loop.adamw
 
     def adamw_going_bad(params, cfg):
         optimizer = adamw(params, cfg)
         optimizer.register_step_post_hook(lambda opt, args, kwargs: params[-1].data.view(-1)[0].fill_(float("inf"))
                                           if opt.state[params[0]]["step"] == 2 else None)
         return optimizer
-    monkeypatch.setattr(train, "adamw", adamw_going_bad)
+    monkeypatch.setattr(loop, "adamw", adamw_going_bad)
     out = tmp_path / "run"
     assert train.main(FAST + ["--data", str(toy), "--out", str(out), "--max-steps", "2"]) == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
@@ -411,10 +413,10 @@ def test_cooldown_takes_the_lr_linearly_to_zero_over_the_last_steps(toy, tmp_pat
     constant (OpenVLA's). The optimiser gets it at every step (metrics.jsonl logs it), and a resumed run goes on
     along the same schedule."""
     constant = train.TrainConfig(max_steps=100, lr=1e-3)
-    assert {train.lr_at(constant, s) for s in range(100)} == {1e-3}
+    assert {loop.lr_at(constant, s) for s in range(100)} == {1e-3}
     cfg = train.TrainConfig(max_steps=100, lr=1e-3, cooldown=0.2)
-    assert [train.lr_at(cfg, s) for s in (0, 79, 80)] == [1e-3] * 3
-    assert train.lr_at(cfg, 90) == pytest.approx(5e-4) and train.lr_at(cfg, 99) == pytest.approx(5e-5)
+    assert [loop.lr_at(cfg, s) for s in (0, 79, 80)] == [1e-3] * 3
+    assert loop.lr_at(cfg, 90) == pytest.approx(5e-4) and loop.lr_at(cfg, 99) == pytest.approx(5e-5)
     run(toy, tmp_path, "--max-steps", "2", "--cooldown", "0.5")
     assert train.main(["--resume", str(tmp_path), "--max-steps", "8"]) == 0  # on along an 8-step run's schedule
     lrs = [json.loads(line)["lr"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
@@ -430,10 +432,10 @@ def test_cooldown_applies_to_stage_0_over_its_own_steps(toy, monkeypatch):
         optimizer.register_step_pre_hook(lambda opt, args, kwargs: used.append(opt.param_groups[0]["lr"]))
         return optimizer
 
-    monkeypatch.setattr(train, "adamw", recording_adamw)
+    monkeypatch.setattr(loop, "adamw", recording_adamw)
     cfg = train.TrainConfig(data=str(toy), vision_batch_size=4, lr=1e-3, vision_steps=4, max_steps=100, cooldown=0.5)
     suites, _ = train.load_suites(cfg, tiny=True)
-    train.pretrain_vision(mv.MetaVLA(mv.MetaVLAConfig.tiny()), suites, cfg, show=False)
+    toy_curriculum.pretrain_vision(mv.MetaVLA(mv.MetaVLAConfig.tiny()), suites, cfg, show=False)
     assert used == pytest.approx([1e-3, 1e-3, 1e-3, 5e-4])
 
 
@@ -446,7 +448,7 @@ def test_stage_0_learns_where_things_are(toy):
     for steps in (1, 80):
         torch.manual_seed(0)
         model = mv.MetaVLA(mv.MetaVLAConfig.tiny())
-        errors.append(train.pretrain_vision(model, suites, dataclasses.replace(cfg, vision_steps=steps), show=False))
+        errors.append(toy_curriculum.pretrain_vision(model, suites, dataclasses.replace(cfg, vision_steps=steps), show=False))
     assert errors[1]["vision_found"] > errors[0]["vision_found"] + 0.2
     assert errors[1]["vision_gripper_px"] < 0.5 * errors[0]["vision_gripper_px"]
     assert errors[1]["vision_object_px"] < 0.5 * errors[0]["vision_object_px"]
@@ -456,11 +458,11 @@ def test_stage_1_learns_where_the_gripper_should_go(toy):
     """Stage 1's questions: the decoder's answers' position errors fall well below a fresh decoder's."""
     cfg = train.TrainConfig(data=str(toy), batch_size=16, lr=1e-3, recipe="sft")
     suites, aux = train.load_suites(cfg, tiny=True)
-    tokenizer = train.text_tokenizer(suites, aux)
+    tokenizer = toy_curriculum.text_tokenizer(suites, aux)
     errors = []
     for steps in (1, 300):
         model = train.build_model(cfg, True, {}, "cpu", tokenizer)
-        errors.append(train.pretrain_grounding(model, suites, dataclasses.replace(cfg, ground_steps=steps), show=False))
+        errors.append(toy_curriculum.pretrain_grounding(model, suites, dataclasses.replace(cfg, ground_steps=steps), show=False))
     assert errors[1]["ground_px"] < 0.5 * errors[0]["ground_px"]
 
 
@@ -484,14 +486,14 @@ def test_grounding_answers_are_where_the_expert_heads():
 
 
 def test_the_tiny_run_reads_text_in_word_pieces(toy, tmp_path):
-    """train.text_tokenizer: the toy prompts come out as whole words; the checkpoint carries the tokenizer,
+    """toy_curriculum.text_tokenizer: the toy prompts come out as whole words; the checkpoint carries the tokenizer,
     and a resumed run reads text as the checkpoint does."""
     ckpt = run(toy, tmp_path, "--max-steps", "1")
     model = mv.MetaVLA.from_pretrained(ckpt)
     assert model.config.tokenizer == "sentencepiece" and model.config.base_vocab == model.tokenizer.vocab_size + 256
     ids = mv.prompt_ids(model.tokenizer, "put the left bowl on the plate")
     pieces = [model.tokenizer.sp.id_to_piece(i) for i in ids[1:]]
-    # OpenVLA's template around the instruction: one piece before it, one after (train.template_pieces)
+    # OpenVLA's template around the instruction: one piece before it, one after (toy_curriculum.template_pieces)
     head = "\u2581In:\u2581What\u2581action\u2581should\u2581the\u2581robot\u2581take\u2581to"
     words = ["\u2581put", "\u2581the", "\u2581left", "\u2581bowl", "\u2581on", "\u2581the", "\u2581plate"]
     assert pieces == [head, *words, "?\nOut:", "\u2581"]
@@ -533,12 +535,12 @@ def test_the_toy_stages_and_plans_need_toy_suites(toy, tmp_path, capsys):
 
 
 def test_plan_labels_are_where_each_batch_frame_heads(toy):
-    """train.expert_plans via Batch.indices: each sample's plan is the gripper's position, the expert's next
+    """toy_curriculum.expert_plans via Batch.indices: each sample's plan is the gripper's position, the expert's next
     target and its kind in its own frame's state (the batch's actions and images are that frame's too)."""
     cfg = train.TrainConfig(data=str(toy), batch_size=16, context_fraction=0.5)
     suites, aux = train.load_suites(cfg, tiny=True)
     bank, _ = train.make_banks(cfg, suites, aux, 0, 1)
-    plans = train.expert_plans(suites, "--plan-tokens")
+    plans = toy_curriculum.expert_plans(suites, "--plan-tokens")
     batch = bank.next_batch()
     for i, (name, index) in enumerate(zip(batch.datasets, batch.indices)):
         ds = suites[name]
@@ -556,17 +558,17 @@ def test_plan_labels_are_where_each_batch_frame_heads(toy):
 
 
 def test_every_dataset_a_batch_draws_from_has_plans(toy):
-    """train.plan_labels: SFT draws from the auxiliary tasks too (a side view, a bimanual task: its first arm's plan),
+    """train.run_plans: SFT draws from the auxiliary tasks too (a side view, a bimanual task: its first arm's plan),
     MetaVLA from the target suites only."""
     for recipe in ("sft", "metavla"):
         cfg = train.TrainConfig(data=str(toy), recipe=recipe, aux="1single+1bimanual", plan_tokens=5, context_fraction=0.5)
         suites, aux = train.load_suites(cfg, tiny=True)
         bank, _ = train.make_banks(cfg, suites, aux, 0, 1)
-        model = train.build_model(cfg, True, {}, "cpu", train.text_tokenizer(suites, aux))
-        plans = train.plan_labels(cfg, suites, aux, model)
+        model = train.build_model(cfg, True, {}, "cpu", toy_curriculum.text_tokenizer(suites, aux))
+        plans = train.run_plans(cfg, suites, aux, model)
         assert set(plans) == {d.name for d in bank.datasets}
         assert all(p.shape == (len(suites.get(n) or aux[n]), 5) for n, p in plans.items())
-    assert "toy_bimanual_threading" in train.plan_labels(dataclasses.replace(cfg, recipe="sft"), suites, aux, model)
+    assert "toy_bimanual_threading" in train.run_plans(dataclasses.replace(cfg, recipe="sft"), suites, aux, model)
 
 
 def test_a_tiny_run_names_its_plan_before_acting(toy, tmp_path):
@@ -591,18 +593,18 @@ def test_a_plan_names_the_kind_by_the_instructions_own_word_piece(toy):
     stays where it is. A tokenizer without these pieces is refused in one line."""
     cfg = train.TrainConfig(data=str(toy), plan_tokens=5)
     suites, aux = train.load_suites(cfg, tiny=True)
-    tokenizer = train.text_tokenizer(suites, aux)
+    tokenizer = toy_curriculum.text_tokenizer(suites, aux)
     model = train.build_model(cfg, True, {}, "cpu", tokenizer)
-    red_box, basket, here = (tokenizer.sp.piece_to_id(p) for p in (train.kind_piece("red box"), train.kind_piece("basket"),
-                                                                     train.HERE_PIECE))
+    red_box, basket, here = (tokenizer.sp.piece_to_id(p) for p in (toy_curriculum.kind_piece("red box"), toy_curriculum.kind_piece("basket"),
+                                                                     toy_curriculum.HERE_PIECE))
     assert {red_box, basket} <= set(mv.prompt_ids(tokenizer, "put the red box in the basket"))
     kind = np.array([toy_world.KIND_ID["red box"], toy_world.KIND_ID["basket"], -1])
-    plans = train.Plans(np.zeros((3, 2), np.float32), np.full((3, 2), 0.5, np.float32), kind)
-    ids = train.plan_ids(model, plans, 5)  # (3, 5)
+    plans = toy_curriculum.Plans(np.zeros((3, 2), np.float32), np.full((3, 2), 0.5, np.float32), kind)
+    ids = toy_curriculum.plan_ids(model, plans, 5)  # (3, 5)
     assert ids[:, 2].tolist() == [red_box, basket, here] and here != tokenizer.sp.unk_id()
     assert np.array_equal(ids[:, [0, 1, 3, 4]], model.action_tokenizer.encode(np.array([[0, 0, 0.5, 0.5]] * 3)))
-    with pytest.raises(train.TrainError, match="--plan-tokens 4"):
-        train.plan_ids(mv.MetaVLA(mv.MetaVLAConfig.tiny()), plans, 5)  # a byte tokenizer
+    with pytest.raises(toy_curriculum.CurriculumError, match="--plan-tokens 4"):
+        toy_curriculum.plan_ids(mv.MetaVLA(mv.MetaVLAConfig.tiny()), plans, 5)  # a byte tokenizer
 
 
 def test_real_auxiliary_data_directory_joins_the_context_bank(toy, tmp_path):
