@@ -191,6 +191,15 @@ class MARMemory:
     prior_mu: torch.Tensor | None = None  # (S, dz) mean of q(z | s̄_C); stochastic path only
     prior_sigma: torch.Tensor | None = None  # (S, dz)
 
+    @property
+    def key_mask(self) -> torch.Tensor | None:
+        """The attention's mask: None when every pair is real, which spares the attention its masking ops (the
+        same numbers: a mask of all True adds 0 to every score)."""
+        return None if self.all_real else self.set_mask
+
+    def __post_init__(self):
+        self.all_real = bool(self.set_mask.all())
+
     def at(self, j: int) -> MARMemory:
         """Set j alone (S = 1): the memory one decoded position reads."""
         pick = slice(j, j + 1)
@@ -276,7 +285,7 @@ class MAR(nn.Module):
                              f"sets, got {tuple(x_T.shape)}")
         B = x_T.shape[0]
         queries = x_T.transpose(0, 1)  # (S, B, x_dim): set j's queries
-        r_T = self.deterministic.query_projected(queries, memory.k, memory.v, memory.set_mask)  # (S, B, C)
+        r_T = self.deterministic.query_projected(queries, memory.k, memory.v, memory.key_mask)  # (S, B, C)
         if self.latent is None:
             m, kl = r_T, None
         else:

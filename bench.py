@@ -101,6 +101,7 @@ class Sizes:
     big_rounds: int
     kv_rounds: int
     mar_rounds: int
+    mar_calls: int  # predict_action calls per timed round (their mean is one round's time)
     load_llm: mv.LlamaConfig
     load_shard_bytes: int
     load_runs: int
@@ -116,11 +117,11 @@ class Sizes:
 
 
 FULL = Sizes(quick=False, llama_rounds=9, tiny_train_shape=(32, 144), tiny_prefill_shape=(1, 144), big=True,
-             big_rounds=9, kv_rounds=20, mar_rounds=400, load_llm=LOAD_LLM, load_shard_bytes=LOAD_SHARD_BYTES,
+             big_rounds=9, kv_rounds=20, mar_rounds=60, mar_calls=10, load_llm=LOAD_LLM, load_shard_bytes=LOAD_SHARD_BYTES,
              load_runs=3, toy_steps=60, libero_steps=10, eval_trials=2, eval_max_steps=40, eval_rounds=2,
              train_batch=32, train_rounds=8, train_py_steps=10, gpu_rounds=10)
 QUICK = Sizes(quick=True, llama_rounds=3, tiny_train_shape=(4, 64), tiny_prefill_shape=(1, 64), big=False,
-              big_rounds=0, kv_rounds=5, mar_rounds=20, load_llm=LOAD_LLM_QUICK, load_shard_bytes=10**7,
+              big_rounds=0, kv_rounds=5, mar_rounds=10, mar_calls=2, load_llm=LOAD_LLM_QUICK, load_shard_bytes=10**7,
               load_runs=1, toy_steps=5, libero_steps=2, eval_trials=1, eval_max_steps=5, eval_rounds=1,
               train_batch=8, train_rounds=2, train_py_steps=0, gpu_rounds=3)
 
@@ -180,7 +181,8 @@ def paired(ours, baseline, rounds: int, warmup: int = 1, sync=None, clock=None) 
 
 def row(name, ours, baseline, unit, ratio, ratio_is, hw, target=None, note="") -> dict:
     """One line of the table. `ratio` is a number, or the per-round ratios of a paired timing, which give
-    the median and their quartiles (`ratio_iqr`, the noise). It is compared with `target` (op, value)."""
+    the median and their quartiles (`ratio_iqr`, the noise). It meets `target` (op, value) when its whole
+    interquartile range lies on the target's side: a median inside the noise could flip on a rerun."""
     iqr = None
     if isinstance(ratio, (list, tuple)):
         iqr = statistics.quantiles(ratio, n=4, method="inclusive")[::2] if len(ratio) > 1 else [ratio[0]] * 2  # [q1, q3]
@@ -188,7 +190,8 @@ def row(name, ours, baseline, unit, ratio, ratio_is, hw, target=None, note="") -
     met = None
     if target is not None and ratio is not None:
         op, value = target
-        met = bool(ratio >= value) if op == ">=" else bool(ratio <= value)
+        low, high = iqr or (ratio, ratio)
+        met = bool(low >= value) if op == ">=" else bool(high <= value)
     return {"name": name, "ours": ours, "baseline": baseline, "unit": unit, "ratio": ratio, "ratio_iqr": iqr,
             "ratio_is": ratio_is, "target": None if target is None else f"{target[0]} {target[1]:g}", "met": met,
             "hardware": hw, "note": note}
@@ -403,15 +406,19 @@ def mar_overhead(sizes: Sizes, hw: dict) -> list:
     model = tiny_policy(mar=True)
     twin = twin_without_mar(model)
     image = random_images(1, model.config.image_size)[0]
-    with_mar = lambda: model.predict_action(image, INSTRUCTION)  # noqa: E731
-    without = lambda: twin.predict_action(image, INSTRUCTION)  # noqa: E731
     # W_m starts at zero, so both sides must pick the same tokens: a check that they do the same work.
-    np.testing.assert_array_equal(with_mar(), without())
-    o, b, r = paired(with_mar, without, sizes.mar_rounds, warmup=3)
+    np.testing.assert_array_equal(model.predict_action(image, INSTRUCTION), twin.predict_action(image, INSTRUCTION))
+    # A round times several calls: one call's time (14 ms) varies by a few percent from call to call on a shared
+    # CPU, more than the 2 % measured here; the mean of several narrows the rounds' spread (docs/benchmarks.md).
+    calls = sizes.mar_calls
+    with_mar = lambda: [model.predict_action(image, INSTRUCTION) for _ in range(calls)]  # noqa: E731
+    without = lambda: [twin.predict_action(image, INSTRUCTION) for _ in range(calls)]  # noqa: E731
+    o, b, r = paired(with_mar, without, sizes.mar_rounds, warmup=2)
+    o, b = o / calls, b / calls
     # MAR's own work per action, alone: m = MAR(x_T; memory), then W_m m (what predict_action adds).
     x_T, clock, alone = torch.randn(1, model.config.llm.hidden), in_process_clock(), []
     with torch.no_grad():
-        for _ in range(sizes.mar_rounds):
+        for _ in range(sizes.mar_rounds * calls):
             t0 = clock()
             model.mar_head(model.mar_vector(x_T)[0])
             alone.append(clock() - t0)
@@ -422,7 +429,7 @@ def mar_overhead(sizes: Sizes, hw: dict) -> list:
                 hw["cpu"], TARGETS["mar_overhead"],
                 f"overhead {100 * (statistics.median(slower) - 1):+.1f} % (paper 5.5 %); MAR + W_m alone "
                 f"{mar_s * 1e3:.2f} ms = {100 * mar_s / b:.1f} % of without; {Nc} context pairs, batch 1, "
-                f"{model.config.image_size} px, {ACTION_DIM} tokens")]
+                f"{model.config.image_size} px, {ACTION_DIM} tokens; rounds of {calls} calls")]
 
 
 # ----------------------------------------------------------------------------------------------------

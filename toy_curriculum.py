@@ -239,7 +239,7 @@ def plan_ids(model: mv.MetaVLA, plans: Plans, n: int) -> np.ndarray:  # -> (N, n
     sp = getattr(model.tokenizer, "sp", None)  # SentencePiece; a byte tokenizer has no word pieces
     pieces = np.array([sp.piece_to_id(name) for name in names]) if sp else None
     if pieces is None or np.any(pieces == sp.unk_id()):
-        raise CurriculumError("--plan-tokens 5 names object kinds by the tiny tokenizer's word pieces (train.text_tokenizer), "
+        raise CurriculumError("--plan-tokens 5 names object kinds by the tiny tokenizer's word pieces (toy_curriculum.text_tokenizer), "
                          "which this model's tokenizer lacks; use --plan-tokens 4")
     return np.concatenate([bins(plans.gripper), pieces[plans.kind][:, None], bins(plans.target)], axis=1)
 

@@ -788,7 +788,7 @@ class ToyExpert:
         """-> (where arm k heads next (2,), its gripper command, the index of the object there or -1 for none):
         the next unfinished subtask's object, or the destination of the object it holds; -1 when the arm stays
         where it is (done, opening an empty closed gripper, or putting down what no subtask wants). The tiny
-        run's plan tokens name that object's kind and where it is (train.py, "Plans")."""
+        run's plan tokens name that object's kind and where it is (toy_curriculum.py, "Plans")."""
         mine = [s for s in w.task.subtasks if s[0] == k]
         if w.held[k] >= 0:
             sub = next((s for s in mine if s[1] == w.held[k]), None)

@@ -78,6 +78,12 @@ def test_row_judges_targets_both_ways():
     assert r["met"] is True and r["target"] == ">= 1"
     assert bench.row("x", 1.0, 2.0, "ms", 1.05, "w / wo", "cpu", ("<=", 1.02))["met"] is False
     assert bench.row("x", 1.0, None, "s", None, "", "cpu")["met"] is None
+    # measured ratios meet a target only with their whole interquartile range on its side
+    rounds = [0.98, 1.01, 1.02, 1.03, 1.06]  # median 1.02, quartiles 1.01-1.03
+    assert bench.row("x", 1.0, 1.0, "ms", rounds, "b / o", "cpu", (">=", 1.0))["met"] is True
+    assert bench.row("x", 1.0, 1.0, "ms", rounds, "b / o", "cpu", (">=", 1.02))["met"] is False  # median on it, q1 below
+    assert bench.row("x", 1.0, 1.0, "ms", rounds, "w / wo", "cpu", ("<=", 1.03))["met"] is True
+    assert bench.row("x", 1.0, 1.0, "ms", rounds, "w / wo", "cpu", ("<=", 1.025))["met"] is False
 
 
 def test_unknown_section_is_rejected():

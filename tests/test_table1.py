@@ -38,6 +38,15 @@ def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, cap
     for r in lines:  # success against steps: --curve-points 2 of 2 steps
         assert [p["step"] for p in r["curve"]] == [1, 2] and all(p["trials"] == 1 for p in r["curve"])
     assert "| row | step 1 | step 2 |" in table and (out / "steps.png").stat().st_size > 0
+    # MAR's attention over the context pairs, at step 0 and trained, by group: shares of one whole
+    (attention,) = [json.loads(line) for line in (out / "attention.jsonl").read_text().splitlines()]
+    assert (attention["row"], attention["seed"]) == ("metavla", 7) and attention["frames"] == 8 * 4  # 8 batches of 4
+    for stage in ("uniform", "step 0", "trained"):
+        assert set(attention[stage]) == set(table1.GROUPS)
+        assert sum(attention[stage].values()) == pytest.approx(1.0, abs=1e-3)
+    assert attention["uniform"]["auxiliary"] == 0  # no auxiliary tasks in this row
+    assert {f["suite"] for f in attention["picture"]} == set(table1.SUITES)
+    assert "| metavla | trained |" in table and (out / "attention.png").stat().st_size > 0
     capsys.readouterr()
 
     def no_training(*args, **kwargs):
