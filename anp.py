@@ -74,7 +74,15 @@ class AttentionBlock(nn.Module):
         self.proj = mlp(dim, dim, dim, 2)
 
     def forward(self, query, key, value, key_mask=None):
-        return self.attend(query, *self.project_kv(key, value), key_mask)
+        # q before k and v: self-attention feeds one tensor to all three, and autograd sums their gradients in
+        # the order of this graph (another order rounds differently)
+        q = self._heads(self.q_proj(query))
+        return self._attention(query, q, *self.project_kv(key, value), key_mask)
+
+    def attend(self, query, k, v, key_mask=None):
+        """query (B, Nq, C) into a set whose k, v (B, nh, Nk, hs) are already projected (`project_kv`); key_mask
+        (B, Nk) -> (B, Nq, C)."""
+        return self._attention(query, self._heads(self.q_proj(query)), k, v, key_mask)
 
     def _heads(self, x):  # (B, N, C) -> (B, nh, N, hs)
         B, N, C = x.shape
@@ -85,12 +93,11 @@ class AttentionBlock(nn.Module):
         k, v (B, nh, Nk, hs)."""
         return self._heads(self.k_proj(key)), self._heads(self.v_proj(value))
 
-    def attend(self, query, k, v, key_mask=None):
-        """query (B, Nq, C), projected k, v (B, nh, Nk, hs), key_mask (B, Nk) -> (B, Nq, C)."""
+    def _attention(self, query, q, k, v, key_mask):
         B, Nq, C = query.shape
         mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, Nk), True = attend
         # Attention(q, k, v) = softmax(q k^T / sqrt(hs)) v per head, masked keys left out of the softmax
-        a = F.scaled_dot_product_attention(self._heads(self.q_proj(query)), k, v, attn_mask=mask)  # (B, nh, Nq, hs)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, nh, Nq, hs)
         a = a.transpose(1, 2).reshape(B, Nq, C)  # (B, Nq, C)
         return self.proj(self.norm(query + self.out_proj(a)))  # (B, Nq, C)
 

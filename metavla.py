@@ -481,6 +481,7 @@ class KVCache:
     def __init__(self):
         self.k, self.v = {}, {}
         self.valid = None  # (B, S) bool: which slots hold real tokens (right padding is masked out)
+        self.full = True  # every slot real: a decoded token then attends to all of them, without a mask
 
     @property
     def length(self) -> int:
@@ -493,6 +494,9 @@ class KVCache:
         return k, v
 
 
+CAUSAL = "causal"  # Llama.hidden's mask when it is the plain causal one (no padding, nothing cached before)
+
+
 class LlamaAttention(nn.Module):
     def __init__(self, c: LlamaConfig, layer: int):
         super().__init__()
@@ -503,7 +507,7 @@ class LlamaAttention(nn.Module):
         self.v_proj = nn.Linear(c.hidden, c.kv_heads * hs, bias=False)
         self.o_proj = nn.Linear(c.heads * hs, c.hidden, bias=False)
 
-    def forward(self, x, cos, sin, mask, cache):  # x (B, T, C); mask (B, 1, T, S) bool, True = attend
+    def forward(self, x, cos, sin, mask, cache):  # x (B, T, C); mask (B, 1, T, S) bool, True = attend, or CAUSAL or None
         B, T, C = x.shape
         hs = C // self.c.heads
         q = self.q_proj(x).view(B, T, self.c.heads, hs).transpose(1, 2)  # (B, nh, T, hs)
@@ -514,7 +518,9 @@ class LlamaAttention(nn.Module):
             k, v = cache.update(self.layer, k, v)  # (B, nkv, S, hs)
         # softmax(q k^T / sqrt(hs) + causal and padding mask) v; grouped-query attention: each group of nh / nkv
         # query heads shares one key/value head.
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=self.c.kv_heads != self.c.heads)
+        causal = mask is CAUSAL
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=None if causal else mask, is_causal=causal,
+                                           enable_gqa=self.c.kv_heads != self.c.heads)
         return self.o_proj(y.transpose(1, 2).reshape(B, T, C))
 
 
@@ -569,10 +575,18 @@ class Llama(nn.Module):
         all_valid = torch.cat([past, valid], dim=1)  # (B, S)
         position_ids = (all_valid.long().cumsum(1) - 1).clamp(min=0)[:, past.shape[1]:]  # (B, T)
         S = all_valid.shape[1]
-        causal = torch.ones(T, S, dtype=torch.bool, device=embeds.device).tril(S - T)  # slot s <= query slot
-        mask = (causal[None] & all_valid[:, None, :])[:, None]  # (B, 1, T, S)
+        # Without padding the mask is SDPA's own: is_causal for a fresh sequence, none for one new token after the
+        # cache (it sees every slot). Neither reads a (B, 1, T, S) mask; the numbers are the same (docs/benchmarks.md).
+        full = (cache is None or cache.full) and (attention_mask is None or bool(valid.all()))
+        if full and S == T:
+            mask = CAUSAL
+        elif full and T == 1:
+            mask = None
+        else:
+            causal = torch.ones(T, S, dtype=torch.bool, device=embeds.device).tril(S - T)  # slot s <= query slot
+            mask = (causal[None] & all_valid[:, None, :])[:, None]  # (B, 1, T, S)
         if cache is not None:
-            cache.valid = all_valid
+            cache.valid, cache.full = all_valid, full
         cos, sin = rope_cos_sin(position_ids, self.config.hidden // self.config.heads, self.config.rope_theta, embeds.dtype)
         x = embeds
         for layer in self.layers:
