@@ -268,7 +268,8 @@ class MAR(nn.Module):
         x_C = torch.where(set_mask[..., None], x_C, 0)
         pairs_C = torch.where(set_mask[..., None], self._pairs(x_C, y_C, y_mask), 0)  # (S, Nc, pair_dim)
         r_C, k_C = self.deterministic.encode(x_C, pairs_C, set_mask)  # (S, Nc, C) each
-        k, v = self.deterministic.cross_attn.project_kv(k_C, r_C)  # (S, nh, Nc, hs) each
+        # (S, nh, Nc, hs) each, laid out contiguously: every query reads them whole (the same numbers as the views)
+        k, v = (t.contiguous() for t in self.deterministic.cross_attn.project_kv(k_C, r_C))
         if self.latent is None:
             return MARMemory(k, v, set_mask)
         prior = self.latent(pairs_C, set_mask)  # q(z | s̄_C)

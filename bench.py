@@ -101,7 +101,7 @@ class Sizes:
     big_rounds: int
     kv_rounds: int
     mar_rounds: int
-    mar_calls: int  # predict_action calls per timed round (their mean is one round's time)
+    mar_calls: int  # predict_action calls of each side per timed round, in turn
     load_llm: mv.LlamaConfig
     load_shard_bytes: int
     load_runs: int
@@ -117,7 +117,7 @@ class Sizes:
 
 
 FULL = Sizes(quick=False, llama_rounds=9, tiny_train_shape=(32, 144), tiny_prefill_shape=(1, 144), big=True,
-             big_rounds=9, kv_rounds=20, mar_rounds=60, mar_calls=10, load_llm=LOAD_LLM, load_shard_bytes=LOAD_SHARD_BYTES,
+             big_rounds=9, kv_rounds=20, mar_rounds=24, mar_calls=20, load_llm=LOAD_LLM, load_shard_bytes=LOAD_SHARD_BYTES,
              load_runs=3, toy_steps=60, libero_steps=10, eval_trials=2, eval_max_steps=40, eval_rounds=2,
              train_batch=32, train_rounds=8, train_py_steps=10, gpu_rounds=10)
 QUICK = Sizes(quick=True, llama_rounds=3, tiny_train_shape=(4, 64), tiny_prefill_shape=(1, 64), big=False,
@@ -157,25 +157,30 @@ def in_process_clock():
     return time.process_time if torch.get_num_threads() == 1 else time.perf_counter
 
 
-def paired(ours, baseline, rounds: int, warmup: int = 1, sync=None, clock=None) -> tuple[float, float, list]:
+def paired(ours, baseline, rounds: int, warmup: int = 1, sync=None, clock=None, calls: int = 1) -> tuple[float, float, list]:
     """Time two callables interleaved -> (median ours s, median baseline s, [baseline / ours per round]).
 
-    Each round runs both, alternating which goes first, so drift (thermal, a neighbour's job) hits both.
-    `clock` defaults to in_process_clock(); GPU timings pass wall time and a `sync`."""
+    A round runs both `calls` times, one call of each in turn, alternating which goes first, so drift (thermal,
+    a neighbour's job) hits both; its times are the sums over its calls. More calls per round narrow the
+    rounds' spread where single calls vary more than the difference measured. `clock` defaults to
+    in_process_clock(); GPU timings pass wall time and a `sync`."""
     clock = clock or in_process_clock()
     for _ in range(warmup):
         ours(), baseline()
     t_ours, t_base = [], []
     for r in range(rounds):
-        sides = [(ours, t_ours), (baseline, t_base)]
-        for fn, times in (sides if r % 2 == 0 else sides[::-1]):
-            if sync:
-                sync()
-            t0 = clock()
-            fn()
-            if sync:
-                sync()
-            times.append(clock() - t0)
+        spent = {id(ours): 0.0, id(baseline): 0.0}
+        for i in range(calls):
+            for fn in ((ours, baseline) if (r + i) % 2 == 0 else (baseline, ours)):
+                if sync:
+                    sync()
+                t0 = clock()
+                fn()
+                if sync:
+                    sync()
+                spent[id(fn)] += clock() - t0
+        t_ours.append(spent[id(ours)] / calls)
+        t_base.append(spent[id(baseline)] / calls)
     return statistics.median(t_ours), statistics.median(t_base), [b / o for o, b in zip(t_ours, t_base)]
 
 
@@ -408,13 +413,12 @@ def mar_overhead(sizes: Sizes, hw: dict) -> list:
     image = random_images(1, model.config.image_size)[0]
     # W_m starts at zero, so both sides must pick the same tokens: a check that they do the same work.
     np.testing.assert_array_equal(model.predict_action(image, INSTRUCTION), twin.predict_action(image, INSTRUCTION))
-    # A round times several calls: one call's time (14 ms) varies by a few percent from call to call on a shared
-    # CPU, more than the 2 % measured here; the mean of several narrows the rounds' spread (docs/benchmarks.md).
+    # A round sums several calls of each side, in turn: one call's time varies by several percent from call to
+    # call, more than the 2 % measured here (docs/benchmarks.md).
     calls = sizes.mar_calls
-    with_mar = lambda: [model.predict_action(image, INSTRUCTION) for _ in range(calls)]  # noqa: E731
-    without = lambda: [twin.predict_action(image, INSTRUCTION) for _ in range(calls)]  # noqa: E731
-    o, b, r = paired(with_mar, without, sizes.mar_rounds, warmup=2)
-    o, b = o / calls, b / calls
+    with_mar = lambda: model.predict_action(image, INSTRUCTION)  # noqa: E731
+    without = lambda: twin.predict_action(image, INSTRUCTION)  # noqa: E731
+    o, b, r = paired(with_mar, without, sizes.mar_rounds, warmup=5, calls=calls)
     # MAR's own work per action, alone: m = MAR(x_T; memory), then W_m m (what predict_action adds).
     x_T, clock, alone = torch.randn(1, model.config.llm.hidden), in_process_clock(), []
     with torch.no_grad():
