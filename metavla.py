@@ -131,6 +131,8 @@ class MetaVLAConfig:
     # Where MAR reads (MAR_READINGS; docs/design.md, "MAR's reading"): "once", one query per sample, the hidden
     # state before the first action token, whose W_m m is added at every position; "per-position", a query at
     # every decoded position (plan and action tokens), reading the context frames' hidden states at that position.
+    # "once" is the default: at toy scale the two measured within the seeds' spread of each other
+    # (docs/table1.md), and once costs one MAR query per action rather than one per decoded token.
     mar_reading: str = "once"
     # LoRA adapters on the backbone's linear layers (0 = none); stored so a LoRA checkpoint reloads as is.
     lora_rank: int = 0

@@ -1,22 +1,25 @@
 """The paper's table 1 at toy scale: SFT and MetaVLA, with and without the auxiliary tasks, over seeds.
 
-    python table1.py                          # 5 rows x seeds 7, 8, 9, the tiny run's settings
+    python table1.py                          # 6 rows x seeds 7, 8, 9, the tiny run's settings
     python table1.py --seeds 7 --rows sft,metavla --max-steps 300    # a reduced table (train.py flags pass on)
 
 The paper's table 1 (sec. 4, LIBERO, four suites' average): SFT-4LIBERO 76.2; SFT co-trained on the
 auxiliary tasks 8.6; MetaVLA 77.8; MetaVLA with the auxiliary tasks in its context bank 79.3. Here each row is
-`train.py --tiny` with one recipe and one auxiliary setting, everything else the tiny run's. The auxiliary
-rows take the toy tasks that stand in for the paper's six GR00T tasks (`--aux 5single+1bimanual`: five tasks
-seen by another camera, one of another embodiment; docs/toy_world.md).
+`train.py --tiny` with one recipe and one auxiliary setting, everything else the tiny run's; two rows the paper
+does not have: the stochastic path, and MAR read at each decoded position. The auxiliary rows take the toy tasks
+that stand in for the paper's six GR00T tasks (`--aux 5single+1bimanual`: five tasks seen by another camera,
+one of another embodiment; toy_world.py).
 
 - Rows of one seed share stage 0: the first row trains the vision tower, the others read it (`--vision-from`).
 - The MetaVLA rows are evaluated three times more, with MAR's context taken apart or drawn anew (evaluate.py
   `--mar off`, `--context shuffled`, `--context redraw`): if MetaVLA's success comes from its context, the first
   two should fall, and the third tells how much one draw of context pairs matters.
+- Success against steps: the CURVE_ROWS are also evaluated at every quarter of their steps (--curve-points).
+- What MAR attends to: each MetaVLA run's cross-attention at step 0 and trained, by the context pair's task.
 - Resumable: a run whose line is in results.jsonl is not run again; an interrupted one resumes from its last
-  save (every SAVE_EVERY steps).
-- Writes OUT/results.jsonl (one line per run), OUT/table1.md (mean and min-max over seeds) and OUT/table1.png
-  (a bar per row and suite, each seed a dot).
+  save (every SAVE_EVERY steps); an ablation, curve or attention measurement a line lacks is made next time.
+- Writes OUT/results.jsonl (one line per run), OUT/attention.jsonl, OUT/table1.md (mean and min-max over
+  seeds), OUT/table1.png (a bar per row and suite, each seed a dot), OUT/steps.png and OUT/attention.png.
 """
 from __future__ import annotations
 
