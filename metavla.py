@@ -138,10 +138,10 @@ class MetaVLAConfig:
     lora_rank: int = 0
     lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
     # Plan tokens (the tiny run's, toy world only; 0 = OpenVLA, which emits the action tokens alone): before
-    # the action the decoder writes this many tokens, whose labels the caller supplies (toy_curriculum.py, "Plans": where
-    # the gripper is, the kind of object it heads for as a word piece, where that is, positions as action bins),
-    # in the manner of embodied chain-of-thought (Zawalski et al. 2024, who add the gripper's position and the
-    # objects' boxes as text); the action tokens then attend to that answer.
+    # the action the decoder writes this many tokens, whose labels the caller supplies (toy_curriculum.py,
+    # "Plans": where the gripper is, the kind of object it heads for as a word piece, where that is, positions as
+    # action bins), in the manner of embodied chain-of-thought (Zawalski et al. 2024, who add the gripper's
+    # position and the objects' boxes as text); the action tokens then attend to that answer.
     plan_tokens: int = 0
 
     def __post_init__(self):

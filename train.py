@@ -23,8 +23,8 @@ world's state (which patch each thing is in, where it is) and freezes it (`--vis
 the stand-in for OpenVLA's pre-trained towers; at every step the decoder first names its plan, where the gripper
 is, the kind of object it heads for and where that is, then the action (`--plan-tokens 5`). Stage 1
 (`--ground-steps`, for models without plan tokens) asks where to go before the VLA steps instead. The step
-computes the LM head only where a label is
-(`MetaVLA.forward(all_logits=False)`), and the tiny run's closed loop steps a suite's episodes together.
+computes the LM head only where a label is (`MetaVLA.forward(all_logits=False)`), and the tiny run's closed
+loop steps a suite's episodes together.
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
 Checkpoints are the directory of docs/design.md ("Checkpoints"), swapped into place so that a crash at any point leaves one
@@ -95,8 +95,9 @@ class TrainConfig:
     vision_from: str = ""  # stage 0's tower from an earlier run's vision_tower.safetensors instead of training it again
     freeze_vision: bool = False  # keep the vision tower(s) fixed while the VLA trains
     ground_steps: int = 0  # stage 1, toy world only: the decoder answers "where should the gripper go?" (0 = none)
-    plan_tokens: int = 0  # toy world only: before each action the decoder names its plan, toy_curriculum.PLAN_LAYOUTS[n] (5: gripper
-    # x, y, the kind of object it heads for, that object's x, y); 0 = the action alone, as OpenVLA
+    plan_tokens: int = 0  # toy world only: before each action the decoder names its plan,
+    # toy_curriculum.PLAN_LAYOUTS[n] (5: gripper x, y, the kind of object it heads for, that object's x, y); 0 = the
+    # action alone, as OpenVLA
     filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (OpenVLA regenerate_libero_dataset.py)
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
