@@ -146,6 +146,11 @@ def load_tensors(path: Path, names=None) -> dict:
 FINITE_CHUNK = 1 << 24  # elements per slice of check_finite's mask: 16 MB, small beside the weights (section 1)
 
 
+def checkpoint_tensors(path: Path) -> dict:
+    """Every tensor of a checkpoint directory (all its shards), each checked to be finite."""
+    return {k: t for file in checkpoint_files(path) for k, t in load_tensors(file).items()}
+
+
 def check_finite(t: torch.Tensor, file, key: str) -> torch.Tensor:
     """`t`, refused by file and key when it holds a NaN or an infinity: such a model still acts, and its
     evaluation reads as a quiet 0 % rather than an error. Checked in slices, so the mask stays small."""

@@ -906,9 +906,12 @@ class MetaVLA(nn.Module):
         path, training only)."""
         return self.mar(x_T, self.context_memory(), y_T=y_T, y_T_mask=y_T_mask)
 
-    def read_positions(self, query):
-        """query (B,): the position before the first decoded token -> (B, mar_sets) the positions MAR reads at."""
-        return query[:, None] + torch.arange(self.config.mar_sets, device=query.device)
+    def read_hidden(self, h, query):
+        """The per-position reading's inputs: h (B, T', C) at the mar_sets positions from `query` (B,), the position
+        before the first decoded token, on -> (B, J, C). A position past the sequence (without labels only the
+        first is real) takes the last one; MAR masks it, or its bias lands on padding."""
+        reads = query[:, None] + torch.arange(self.config.mar_sets, device=query.device)  # (B, J)
+        return hidden_at(h, reads.clamp(max=h.shape[1] - 1))
 
     @torch.no_grad()
     def query_features(self, images, instructions) -> torch.Tensor:
@@ -930,9 +933,7 @@ class MetaVLA(nn.Module):
         input_ids, attention_mask, labels = self.tokenize(instructions, actions, action_mask, plans=plans)
         mask = self.expand_mask(attention_mask, 1)
         h = self.llm.hidden(self.embed(self.preprocess(images), input_ids), mask)  # (B, T', C)
-        query = (self.expand_mask(labels, IGNORE_INDEX) != IGNORE_INDEX).long().argmax(1) - 1
-        reads = self.read_positions(query).clamp(max=h.shape[1] - 1)  # a frame with fewer tokens: masked in MAR
-        return h[torch.arange(len(h), device=h.device)[:, None], reads]  # (B, J, C)
+        return self.read_hidden(h, first_label(self.expand_mask(labels, IGNORE_INDEX)) - 1)  # (B, J, C)
 
     def set_context(self, x_C, y_C, y_mask):
         """Install the context memory: x_C (Nc, C) backbone features (per-position reading: (Nc, J, C)), y_C
@@ -965,7 +966,7 @@ class MetaVLA(nn.Module):
         # x_T: the hidden state at the position that predicts the first action token (docs/design.md, "The context memory"):
         # one before the first label, or the last real token when there are no labels (inference).
         if full_labels is not None:
-            query = (full_labels != IGNORE_INDEX).long().argmax(1) - 1
+            query = first_label(full_labels) - 1
         else:
             query = mask.sum(1) - 1
         x_T = hidden_at(h, query)  # (B, C)
@@ -975,8 +976,7 @@ class MetaVLA(nn.Module):
         elif self.mar is not None:
             y_T, y_T_mask = (self.label_actions(full_labels) if full_labels is not None else (None, None))
             if self.config.mar_reading == "per-position":
-                reads = self.read_positions(query).clamp(max=h.shape[1] - 1)  # (B, J); without labels only the first is real
-                m, kl = self.mar_vector(h[torch.arange(B, device=h.device)[:, None], reads], y_T, y_T_mask)  # (B, J, dm)
+                m, kl = self.mar_vector(self.read_hidden(h, query), y_T, y_T_mask)  # (B, J, dm)
             else:
                 m, kl = self.mar_vector(x_T, y_T, y_T_mask)
                 m = m[:, None]  # (B, 1, dm)
@@ -1151,8 +1151,15 @@ def mar_bias_at(bias, query, rows, positions):
 
 
 def hidden_at(h, positions):
-    """h (B, T, C) at one position per sample, positions (B,) -> (B, C): x_T, or a context pair's x_C."""
-    return h[torch.arange(len(h), device=h.device), positions]
+    """h (B, T, C) at one position per sample, positions (B,) -> (B, C): x_T, or a context pair's x_C; or at
+    several, positions (B, J) -> (B, J, C)."""
+    rows = torch.arange(len(h), device=h.device)
+    return h[rows.view(-1, *[1] * (positions.dim() - 1)), positions]
+
+
+def first_label(labels):
+    """labels (B, T) -> (B,): each row's first labelled position (the first token it is asked to predict)."""
+    return (labels != IGNORE_INDEX).long().argmax(1)
 
 
 def plan_positions(labels, n_plan: int):

@@ -28,6 +28,7 @@ import json
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -168,7 +169,7 @@ def add_curve(args, line: dict, where: Path, train_flags) -> bool:
 
 
 def same_weights(a: Path, b: Path) -> bool:
-    ta, tb = ({k: v for f in loading.checkpoint_files(c) for k, v in loading.load_tensors(f).items()} for c in (a, b))
+    ta, tb = loading.checkpoint_tensors(a), loading.checkpoint_tensors(b)
     return ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
 
 
@@ -391,8 +392,6 @@ def measure_attention(args, train_flags, line: dict) -> dict:
     """A MetaVLA line's attention at step 0 (the run rebuilt as it started: the same seed, stage-0 tower and
     first context draw) and after training (its checkpoint and the memory it acts with), over the same target
     frames; with the shares a uniform attention would give, and a few frames' weights pair by pair."""
-    import tempfile
-
     vision_from = Path(line["vision_from"]) if line.get("vision_from") else None
     with tempfile.TemporaryDirectory() as tmp:
         run = train.start_run(run_argv(args, line["row"], line["seed"], Path(tmp) / "run", train_flags, vision_from))

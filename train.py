@@ -541,10 +541,7 @@ def load_train_state(out: Path) -> dict:
 
 def load_weights(model: mv.MetaVLA, ckpt: Path):
     """Resume: the rebuilt model (same recipe, same LoRA adapters) takes the saved tensors, strictly."""
-    state = {}
-    for file in loading.checkpoint_files(ckpt):
-        state.update(loading.load_tensors(file))  # every tensor, each checked to be finite
-    missing, unexpected = model.load_state_dict(state, strict=False)
+    missing, unexpected = model.load_state_dict(loading.checkpoint_tensors(ckpt), strict=False)
     if missing or unexpected:
         raise TrainError(f"--resume {ckpt}: weights do not match the run's model (missing {missing[:3]}, unexpected {unexpected[:3]})")
 
