@@ -143,9 +143,6 @@ def load_tensors(path: Path, names=None) -> dict:
         return {n: check_finite(read_tensor(f, header[n], start), path, n) for n in names}
 
 
-FINITE_CHUNK = 1 << 24  # elements per slice of check_finite's mask: 16 MB, small beside the weights (section 1)
-
-
 def checkpoint_tensors(path: Path) -> dict:
     """Every tensor of a checkpoint directory (all its shards), each checked to be finite."""
     return {k: t for file in checkpoint_files(path) for k, t in load_tensors(file).items()}
@@ -153,8 +150,10 @@ def checkpoint_tensors(path: Path) -> dict:
 
 def check_finite(t: torch.Tensor, file, key: str) -> torch.Tensor:
     """`t`, refused by file and key when it holds a NaN or an infinity: such a model still acts, and its
-    evaluation reads as a quiet 0 % rather than an error. Checked in slices, so the mask stays small."""
-    if t.is_floating_point() and not all(bool(torch.isfinite(part).all()) for part in t.reshape(-1).split(FINITE_CHUNK)):
+    evaluation reads as a quiet 0 % rather than an error. The smallest and largest value say it without a copy:
+    a NaN makes both NaN, an infinity is one of them (torch.isfinite builds masks and |t|, a transient of twice
+    the tensor's size in bf16)."""
+    if t.is_floating_point() and t.numel() and not bool(torch.isfinite(torch.stack(torch.aminmax(t))).all()):
         raise CheckpointError(f"{file}: key '{key}' holds NaN or infinite values, expected finite numbers")
     return t
 

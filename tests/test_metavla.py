@@ -581,6 +581,23 @@ def test_non_finite_weights_are_refused_by_file_and_key(tiny, tmp_path):
         mv.MetaVLA.from_pretrained(tmp_path / "inf")
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16])
+def test_check_finite_finds_each_kind_of_non_finite_value_anywhere(dtype):
+    """check_finite reads a tensor's smallest and largest value: NaN, +inf and -inf are caught at the first, a
+    middle and the last element; the largest finite numbers of the dtype, an empty tensor and integers pass."""
+    big = torch.finfo(dtype).max
+    finite = torch.tensor([big, -big, 0.0, 1.5] * 25, dtype=dtype)  # (100,)
+    assert loading.check_finite(finite, "f", "k") is finite
+    loading.check_finite(torch.empty(0, 3, dtype=dtype), "f", "empty")
+    loading.check_finite(torch.tensor([2**31 - 1, -5]), "f", "ints")
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        for at in (0, 57, 99):
+            t = finite.clone().view(4, 25)
+            t.view(-1)[at] = bad
+            with pytest.raises(loading.CheckpointError, match="f: key 'k' holds NaN or infinite values"):
+                loading.check_finite(t, "f", "k")
+
+
 # A save, killed at each of its points (atomic_directory's steps 1-5): `write` raising, a rename raising, the
 # removal of the old copy raising. A killed process cleans nothing up, so shutil.rmtree does nothing meanwhile.
 KILL_POINTS = {  # point -> the checkpoint a reader finds afterwards (A: the one before, B: the one being saved)
