@@ -38,13 +38,24 @@ Y_WIDTH = 14  # the widest action in MetaVLA's context bank (bimanual, 2 x 7-DoF
 # Leaf pieces: MLP, masked mean, multi-head attention block over sets
 
 
-def mlp(d_in, d_hidden, d_out, n_layers):
-    """n_layers Linear layers with ReLU between them, none after the last (the reference's batch_mlp)."""
-    dims = [d_in] + [d_hidden] * (n_layers - 1) + [d_out]
-    layers = []
-    for a, b in zip(dims[:-1], dims[1:]):
-        layers += [nn.Linear(a, b), nn.ReLU()]
-    return nn.Sequential(*layers[:-1])
+class MLP(nn.Module):
+    """n_layers Linear layers with ReLU between them, none after the last (the reference's batch_mlp).
+
+    The layers are named 0, 2, 4, ..., as in an nn.Sequential with the ReLU modules between them, so checkpoints
+    keep their keys; F.relu in place of those modules and of the Sequential's own call spares MAR's per-action
+    query four module calls (docs/benchmarks.md)."""
+
+    def __init__(self, d_in, d_hidden, d_out, n_layers):
+        super().__init__()
+        dims = [d_in] + [d_hidden] * (n_layers - 1) + [d_out]
+        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+            self.add_module(str(2 * i), nn.Linear(a, b))
+
+    def forward(self, x):
+        *hidden, last = self._modules.values()
+        for layer in hidden:
+            x = F.relu(layer(x))
+        return last(x)
 
 
 def masked_mean(h, set_mask):
@@ -71,7 +82,7 @@ class AttentionBlock(nn.Module):
         self.q_proj, self.k_proj, self.v_proj = (nn.Linear(dim, dim) for _ in range(3))
         self.out_proj = nn.Linear(dim, dim)
         self.norm = nn.LayerNorm(dim)
-        self.proj = mlp(dim, dim, dim, 2)
+        self.proj = MLP(dim, dim, dim, 2)
 
     def forward(self, query, key, value, key_mask=None):
         # q before k and v: self-attention feeds one tensor to all three, and autograd sums their gradients in
@@ -127,10 +138,10 @@ class DeterministicPath(nn.Module):
     def __init__(self, x_dim, pair_dim, hidden, n_heads, attentive=True):
         super().__init__()
         self.attentive = attentive
-        self.pair_mlp = mlp(pair_dim, hidden, hidden, 3)
+        self.pair_mlp = MLP(pair_dim, hidden, hidden, 3)
         if attentive:
             self.self_attn = AttentionBlock(hidden, n_heads)
-            self.key_query_mlp = mlp(x_dim, hidden, hidden, 2)  # ANP reference: rep='mlp', shared
+            self.key_query_mlp = MLP(x_dim, hidden, hidden, 2)  # ANP reference: rep='mlp', shared
             self.cross_attn = AttentionBlock(hidden, n_heads)
 
     def encode(self, x_C, pairs_C, set_mask=None):
@@ -157,10 +168,10 @@ class LatentPath(nn.Module):
     def __init__(self, pair_dim, hidden, latent_dim, n_heads, attentive=True):
         super().__init__()
         self.attentive = attentive
-        self.pair_mlp = mlp(pair_dim, hidden, hidden, 3)
+        self.pair_mlp = MLP(pair_dim, hidden, hidden, 3)
         if attentive:
             self.self_attn = AttentionBlock(hidden, n_heads)
-        self.head = mlp(hidden, hidden, 2 * latent_dim, 2)  # -> (mu, pre-sigma)
+        self.head = MLP(hidden, hidden, 2 * latent_dim, 2)  # -> (mu, pre-sigma)
 
     def forward(self, pairs, set_mask=None):
         """pairs (B, N, pair_dim) -> q(z | s̄) as a Normal with batch shape (B, dz)."""
@@ -286,13 +297,12 @@ class MAR(nn.Module):
         uses the batch. Otherwise (eval, or no y_T) z = prior mean and kl = None.
         """
         one = x_T.dim() == 2
-        x_T = x_T.unsqueeze(1) if one else x_T  # (B, S, x_dim)
         S = memory.k.shape[0]
-        if x_T.dim() != 3 or x_T.shape[1:] != (S, self.x_dim):
+        if x_T.shape[1:] != ((self.x_dim,) if one and S == 1 else (S, self.x_dim)):
             raise ValueError(f"MAR expects x_T (B, {self.x_dim}) or (B, S, {self.x_dim}) with S = {S} context "
                              f"sets, got {tuple(x_T.shape)}")
         B = x_T.shape[0]
-        queries = x_T.transpose(0, 1)  # (S, B, x_dim): set j's queries
+        queries = x_T[None] if one else x_T.transpose(0, 1)  # (S, B, x_dim): set j's queries
         r_T = self.deterministic.query_projected(queries, memory.k, memory.v, memory.key_mask)  # (S, B, C)
         if self.latent is None:
             m, kl = r_T, None
@@ -305,18 +315,17 @@ class MAR(nn.Module):
             else:
                 z, kl = memory.prior_mu, None  # never the target-informed posterior at eval (label leak)
             m = torch.cat([r_T, z[:, None].expand(-1, B, -1)], dim=-1)  # m = [r_T ; z]  (S, B, C + dz)
-        m = m.transpose(0, 1)  # (B, S, out_dim)
-        return (m[:, 0] if one else m), kl
+        return (m[0] if one else m.transpose(0, 1)), kl  # (B, out_dim) or (B, S, out_dim)
 
     @torch.no_grad()
     def attention(self, x_T, memory):
         """What each query reads: the cross-attention's weights over the context pairs, averaged over heads.
         x_T as in `forward` -> (B, Nc), or (B, S, Nc)."""
         one = x_T.dim() == 2
-        queries = (x_T.unsqueeze(1) if one else x_T).transpose(0, 1)  # (S, B, x_dim)
+        queries = x_T[None] if one else x_T.transpose(0, 1)  # (S, B, x_dim), as in `forward`
         w = self.deterministic.cross_attn.weights(self.deterministic.key_query_mlp(queries), memory.k,
-                                                  memory.set_mask).mean(1).transpose(0, 1)  # (B, S, Nc)
-        return w[:, 0] if one else w
+                                                  memory.set_mask).mean(1)  # (S, B, Nc)
+        return w[0] if one else w.transpose(0, 1)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -330,7 +339,7 @@ class ANP(nn.Module):
         super().__init__()
         self.deterministic = DeterministicPath(x_dim, x_dim + y_dim, hidden, n_heads, attentive)
         self.latent = LatentPath(x_dim + y_dim, hidden, latent_dim, n_heads, attentive)
-        self.decoder = mlp(hidden + latent_dim + x_dim, hidden, 2 * y_dim, 3)
+        self.decoder = MLP(hidden + latent_dim + x_dim, hidden, 2 * y_dim, 3)
 
     def forward(self, x_C, y_C, x_T, y_T=None):
         """x_C (B, Nc, x_dim), y_C (B, Nc, y_dim), x_T (B, Nt, x_dim), y_T (B, Nt, y_dim) or None.

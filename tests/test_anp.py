@@ -27,6 +27,22 @@ def queries(b=5, seed=2):
     return torch.randn(b, X_DIM, generator=torch.Generator().manual_seed(seed))
 
 
+def test_mlp_keeps_the_sequential_keys_and_numbers():
+    """MLP names its layers as nn.Sequential(Linear, ReLU, Linear, ReLU, Linear) did, so a checkpoint saved from
+    that form loads, and gives the same outputs bit for bit, forward and backward."""
+    torch.manual_seed(0)
+    seq = torch.nn.Sequential(torch.nn.Linear(6, 8), torch.nn.ReLU(), torch.nn.Linear(8, 8), torch.nn.ReLU(),
+                              torch.nn.Linear(8, 3))
+    mlp = anp.MLP(6, 8, 3, 3)
+    assert list(mlp.state_dict()) == list(seq.state_dict())
+    mlp.load_state_dict(seq.state_dict())
+    x = torch.randn(4, 5, 6, requires_grad=True)
+    out_seq, out_mlp = seq(x), mlp(x)
+    assert torch.equal(out_seq, out_mlp)
+    g = torch.randn_like(out_seq)
+    assert torch.equal(torch.autograd.grad(out_seq, x, g)[0], torch.autograd.grad(out_mlp, x, g)[0])
+
+
 @pytest.mark.parametrize("stochastic", [False, True])
 def test_mar_output_is_invariant_to_context_order(stochastic):
     mar = make_mar(stochastic).eval()
@@ -86,8 +102,8 @@ def test_sigma_floor_holds_even_when_the_network_pushes_sigma_to_zero():
     mar = make_mar()
     model = anp.ANP(hidden=32, latent_dim=16, n_heads=4)
     with torch.no_grad():  # the sigma halves of the output layers' biases to -inf
-        mar.latent.head[-1].bias[LATENT:] = -1e4
-        model.decoder[-1].bias[1:] = -1e4
+        list(mar.latent.head.children())[-1].bias[LATENT:] = -1e4
+        list(model.decoder.children())[-1].bias[1:] = -1e4
     memory = mar.encode_context(*context(6, 7))
     x = torch.randn(3, 8, 1)
     p_y, _ = model.eval()(x, x, x)
