@@ -1,6 +1,6 @@
 """bench.py: the performance claims of MetaVLA-ref, measured side by side in one run.
 
-    python bench.py                        # every section (about 5 minutes on 2 shared CPU cores)
+    python bench.py                        # every section (about 2.5 minutes on 2 shared CPU cores)
     python bench.py --quick --json         # small sizes and few repeats (under a minute), JSON last line
     python bench.py --only kv_cache_speedup,mar_overhead
 
@@ -8,16 +8,19 @@ Every figure is a *ratio* of two things measured in the same run, interleaved ro
 sides alternate which goes first), repeated, and reported as the median of the per-round ratios with
 their quartiles (IQR, the noise), so a neighbour's load on a shared machine moves both sides alike.
 In-process CPU timings use this process's CPU time when torch runs one thread (the default here), so
-time the scheduler gives to other jobs is not counted; subprocess and GPU figures are wall time. The
-table lists, per row: our time (or size, or rate), the baseline's, their ratio and what it means, the
-target when the issue sets one, and the hardware (named in full under the table and in the JSON).
+time the scheduler gives to other jobs is not counted, and malloc keeps freed memory in the process, so the
+page faults of fresh allocations do not add their step-to-step spread (`keep_freed_memory`); subprocess
+and GPU figures are wall time. The table lists, per row: our time (or size, or rate), the baseline's,
+their ratio and what it means, the target where one is set, and the hardware (named in full under
+the table and in the JSON).
 
 Sections (one function each, in this order):
   speedup_vs_transformers  metavla.Llama against transformers' LlamaForCausalLM (sdpa) with identical
                            weights: forward + backward and prefill, tiny and ~100M-parameter configs
   kv_cache_speedup         7 action tokens with our KV cache against recomputing the sequence each step
   mar_overhead             predict_action with MAR (10 tasks x b_C = 32 context pairs) against the same
-                           weights without MAR (paper: +5.5 % latency, 0.3 ms/token, RTX 4090)
+                           weights without MAR, at batch 1 and at evaluate.py's batch of 10 (paper: +5.5 %
+                           latency, 0.3 ms/token, RTX 4090)
   load_peak_rss_ratio      peak resident memory of MetaVLA.from_pretrained (sharded bf16) / size on disk
   rollout_cost             policy against simulator time per step (toy world, LIBERO) and evaluate.py's
                            worker scaling from 1 to 2 processes
@@ -35,6 +38,7 @@ References: the MetaVLA paper, "Efficiency Discussion" and appendix "Experiment 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import datetime
 import gc
 import json
@@ -81,7 +85,7 @@ LIBERO_SUITE = "libero_spatial"
 GPU_BATCH = 10  # evaluate.py's default environments per worker: one batched predict_action per step
 GPU_IMAGE = 224
 
-TARGETS = {  # ratio <op> value; the issue's bars
+TARGETS = {  # ratio <op> value: the claims docs/benchmarks.md holds the project to
     "speedup_vs_transformers": (">=", 1.0),
     "kv_cache_speedup": (">=", 3.0),
     "mar_overhead": ("<=", 1.02),  # (with - without) / without <= 0.02; the paper measured 0.055 ("Experiment Details")
@@ -102,6 +106,7 @@ class Sizes:
     kv_rounds: int
     mar_rounds: int
     mar_calls: int  # predict_action calls of each side per timed round, in turn
+    mar_batch_rounds: int  # the same at evaluate.py's batch of environments, 3 calls per round
     load_llm: mv.LlamaConfig
     load_shard_bytes: int
     load_runs: int
@@ -117,13 +122,13 @@ class Sizes:
 
 
 FULL = Sizes(quick=False, llama_rounds=9, tiny_train_shape=(32, 144), tiny_prefill_shape=(1, 144), big=True,
-             big_rounds=9, kv_rounds=20, mar_rounds=24, mar_calls=20, load_llm=LOAD_LLM, load_shard_bytes=LOAD_SHARD_BYTES,
-             load_runs=3, toy_steps=60, libero_steps=10, eval_trials=2, eval_max_steps=40, eval_rounds=2,
-             train_batch=32, train_rounds=8, train_py_steps=10, gpu_rounds=10)
+             big_rounds=9, kv_rounds=20, mar_rounds=24, mar_calls=20, mar_batch_rounds=16, load_llm=LOAD_LLM,
+             load_shard_bytes=LOAD_SHARD_BYTES, load_runs=3, toy_steps=60, libero_steps=10, eval_trials=2,
+             eval_max_steps=40, eval_rounds=2, train_batch=32, train_rounds=8, train_py_steps=10, gpu_rounds=10)
 QUICK = Sizes(quick=True, llama_rounds=3, tiny_train_shape=(4, 64), tiny_prefill_shape=(1, 64), big=False,
-              big_rounds=0, kv_rounds=5, mar_rounds=10, mar_calls=2, load_llm=LOAD_LLM_QUICK, load_shard_bytes=10**7,
-              load_runs=1, toy_steps=5, libero_steps=2, eval_trials=1, eval_max_steps=5, eval_rounds=1,
-              train_batch=8, train_rounds=2, train_py_steps=0, gpu_rounds=3)
+              big_rounds=0, kv_rounds=5, mar_rounds=10, mar_calls=2, mar_batch_rounds=3, load_llm=LOAD_LLM_QUICK,
+              load_shard_bytes=10**7, load_runs=1, toy_steps=5, libero_steps=2, eval_trials=1, eval_max_steps=5,
+              eval_rounds=1, train_batch=8, train_rounds=2, train_py_steps=0, gpu_rounds=3)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -139,13 +144,30 @@ def cpu_name() -> str:
         return platform.processor() or "unknown CPU"
 
 
-def hardware() -> dict:
-    """What each figure ran on: `cpu` in-process timings (this process's torch threads and clock),
-    `cpu-wall` wall-clock figures (subprocesses with the threads their row names, loads, rollouts)."""
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed memory in this process instead of handing it back to the OS. Otherwise the
+    large temporaries of every training step (the embedding's and the LM head's gradients, the logits) come back
+    as fresh pages each time, and their page faults, for either model, vary from step to step by more than the
+    difference measured (docs/benchmarks.md has the figures).
+    Both sides of every in-process timing run under it alike; child processes keep the defaults. -> whether it
+    applied (not where the C library is not glibc)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # glibc's malloc.h: keep up to 2 GB free at the heap's top; no mmap chunks
+    return bool(libc.mallopt(M_MMAP_MAX, 0)) and bool(libc.mallopt(M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+def hardware(freed_memory_kept: bool = False) -> dict:
+    """What each figure ran on: `cpu` in-process timings (this process's torch threads and clock, and whether
+    malloc keeps freed memory), `cpu-wall` wall-clock figures (subprocesses with the threads their row names,
+    loads, rollouts)."""
     n = torch.get_num_threads()
     base = f"{cpu_name()} ({os.cpu_count()} cores), torch {torch.__version__}"
     clock = "process CPU time" if n == 1 else "wall time"
-    out = {"cpu": f"{base}, {n} thread(s), {clock}", "cpu-wall": f"{base}, wall time, threads as noted"}
+    kept = ", freed memory kept in the process" if freed_memory_kept else ""
+    out = {"cpu": f"{base}, {n} thread(s), {clock}{kept}", "cpu-wall": f"{base}, wall time, threads as noted"}
     if torch.cuda.is_available():
         out["gpu"] = f"{torch.cuda.get_device_name()}, CUDA {torch.version.cuda}, torch {torch.__version__}"
     return out
@@ -429,11 +451,22 @@ def mar_overhead(sizes: Sizes, hw: dict) -> list:
     mar_s = statistics.median(alone)
     Nc = MAR_CONTEXT[0] * MAR_CONTEXT[1]
     slower = [1 / x for x in r]  # with / without
-    return [row("mar_overhead/tiny predict_action", o * 1e3, b * 1e3, "ms", slower, "with / without MAR (time)",
+    rows = [row("mar_overhead/tiny predict_action", o * 1e3, b * 1e3, "ms", slower, "with / without MAR (time)",
                 hw["cpu"], TARGETS["mar_overhead"],
                 f"overhead {100 * (statistics.median(slower) - 1):+.1f} % (paper 5.5 %); MAR + W_m alone "
                 f"{mar_s * 1e3:.2f} ms = {100 * mar_s / b:.1f} % of without; {Nc} context pairs, batch 1, "
                 f"{model.config.image_size} px, {ACTION_DIM} tokens; rounds of {calls} calls")]
+    # evaluate.py steps a worker's environments together: one call for GPU_BATCH observations shares MAR's fixed cost.
+    images, instructions = random_images(GPU_BATCH, model.config.image_size), [INSTRUCTION] * GPU_BATCH
+    with_mar = lambda: model.predict_action(images, instructions)  # noqa: E731
+    without = lambda: twin.predict_action(images, instructions)  # noqa: E731
+    o, b, r = paired(with_mar, without, sizes.mar_batch_rounds, warmup=2, calls=3)
+    slower = [1 / x for x in r]
+    rows.append(row(f"mar_overhead/tiny predict_action, batch {GPU_BATCH}", o * 1e3, b * 1e3, "ms", slower,
+                    "with / without MAR (time)", hw["cpu"], None,
+                    f"overhead {100 * (statistics.median(slower) - 1):+.1f} %; evaluate.py's {GPU_BATCH} environments "
+                    f"per worker in one call; rounds of 3 calls"))
+    return rows
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -887,7 +920,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
     sizes = QUICK if args.quick else FULL
-    hw = hardware()
+    hw = hardware(keep_freed_memory())
     start = time.time()
     rows, sections = [], {}
     for name in args.sections:

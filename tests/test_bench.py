@@ -6,6 +6,7 @@ subprocess with --quick.
 """
 import json
 import math
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -34,6 +35,8 @@ def test_quick_json_structure(quick_run):
     assert set(result) >= {"date", "quick", "wall_s", "threads", "hardware", "sections", "rows"}
     assert result["quick"] is True and result["wall_s"] > 0
     assert "cores" in result["hardware"]["cpu"] and "torch" in result["hardware"]["cpu"]
+    if platform.libc_ver()[0] == "glibc":  # in-process timings keep freed memory (bench.keep_freed_memory)
+        assert result["hardware"]["cpu"].endswith("freed memory kept in the process")
     assert list(result["sections"]) == list(CHEAP)
     for name, sec in result["sections"].items():
         assert sec["status"] in ("ok", "skipped"), (name, sec)
