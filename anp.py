@@ -42,8 +42,8 @@ class MLP(nn.Module):
     """n_layers Linear layers with ReLU between them, none after the last (the reference's batch_mlp).
 
     The layers are named 0, 2, 4, ..., as in an nn.Sequential with the ReLU modules between them, so checkpoints
-    keep their keys; F.relu in place of those modules and of the Sequential's own call spares MAR's per-action
-    query four module calls (docs/benchmarks.md)."""
+    keep their keys; F.relu in place of those modules spares a module call per ReLU, two in MAR's per-action
+    query (docs/benchmarks.md)."""
 
     def __init__(self, d_in, d_hidden, d_out, n_layers):
         super().__init__()
