@@ -106,7 +106,7 @@ class Sizes:
     kv_rounds: int
     mar_rounds: int
     mar_calls: int  # predict_action calls of each side per timed round, in turn
-    mar_batch_rounds: int  # the same at evaluate.py's batch of environments, 3 calls per round
+    mar_batch_rounds: int  # the same at evaluate.py's batch of environments
     load_llm: mv.LlamaConfig
     load_shard_bytes: int
     load_runs: int
@@ -148,9 +148,8 @@ def keep_freed_memory() -> bool:
     """Have glibc's malloc keep freed memory in this process instead of handing it back to the OS. Otherwise the
     large temporaries of every training step (the embedding's and the LM head's gradients, the logits) come back
     as fresh pages each time, and their page faults, for either model, vary from step to step by more than the
-    difference measured (docs/benchmarks.md has the figures).
-    Both sides of every in-process timing run under it alike; child processes keep the defaults. -> whether it
-    applied (not where the C library is not glibc)."""
+    difference measured (docs/benchmarks.md has the figures). Both sides of every in-process timing run under it
+    alike; child processes keep the defaults. -> whether it applied (not where the C library is not glibc)."""
     try:
         libc = ctypes.CDLL("libc.so.6")
     except OSError:
@@ -460,12 +459,13 @@ def mar_overhead(sizes: Sizes, hw: dict) -> list:
     images, instructions = random_images(GPU_BATCH, model.config.image_size), [INSTRUCTION] * GPU_BATCH
     with_mar = lambda: model.predict_action(images, instructions)  # noqa: E731
     without = lambda: twin.predict_action(images, instructions)  # noqa: E731
-    o, b, r = paired(with_mar, without, sizes.mar_batch_rounds, warmup=2, calls=3)
+    batch_calls = 3
+    o, b, r = paired(with_mar, without, sizes.mar_batch_rounds, warmup=2, calls=batch_calls)
     slower = [1 / x for x in r]
     rows.append(row(f"mar_overhead/tiny predict_action, batch {GPU_BATCH}", o * 1e3, b * 1e3, "ms", slower,
                     "with / without MAR (time)", hw["cpu"], None,
                     f"overhead {100 * (statistics.median(slower) - 1):+.1f} %; evaluate.py's {GPU_BATCH} environments "
-                    f"per worker in one call; rounds of 3 calls"))
+                    f"per worker in one call; rounds of {batch_calls} calls"))
     return rows
 
 
