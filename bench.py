@@ -190,18 +190,18 @@ def paired(ours, baseline, rounds: int, warmup: int = 1, sync=None, clock=None, 
         ours(), baseline()
     t_ours, t_base = [], []
     for r in range(rounds):
-        spent = {id(ours): 0.0, id(baseline): 0.0}
+        spent = [0.0, 0.0]  # ours, baseline
         for i in range(calls):
-            for fn in ((ours, baseline) if (r + i) % 2 == 0 else (baseline, ours)):
+            for side in ((0, 1) if (r + i) % 2 == 0 else (1, 0)):
                 if sync:
                     sync()
                 t0 = clock()
-                fn()
+                (ours, baseline)[side]()
                 if sync:
                     sync()
-                spent[id(fn)] += clock() - t0
-        t_ours.append(spent[id(ours)] / calls)
-        t_base.append(spent[id(baseline)] / calls)
+                spent[side] += clock() - t0
+        t_ours.append(spent[0] / calls)
+        t_base.append(spent[1] / calls)
     return statistics.median(t_ours), statistics.median(t_base), [b / o for o, b in zip(t_ours, t_base)]
 
 

@@ -18,9 +18,9 @@ import torch
 import data
 import evaluate
 import loading
+import loop
 import metavla as mv
 import openvla_fixture
-import loop
 import toy_curriculum
 import toy_world
 import train
