@@ -885,11 +885,12 @@ class MetaVLA(nn.Module):
 
     def context_memory(self):
         """MAR's anp.MARMemory of the installed context. Training encodes the (fixed) context pairs again at
-        every step, so that gradients reach MAR's context encoders; at inference the memory is encoded once and
-        reused until the context changes."""
+        every step, so that gradients reach MAR's context encoders; at inference (eval mode, no gradient) the memory
+        is encoded once and reused until the context changes."""
         if self.context is None:
             raise RuntimeError("MetaVLA: MAR needs a context memory; call set_context(x_C, y_C, y_mask) first")
-        if not self.training and self._memory is not None:
+        cached = not (self.training or torch.is_grad_enabled())  # with a gradient, the encoders must see it
+        if cached and self._memory is not None:
             return self._memory
         x_C, y_C, y_mask = self.context
         set_mask = None
@@ -898,7 +899,7 @@ class MetaVLA(nn.Module):
             decoded = self.config.plan_tokens + y_mask.sum(1)  # (Nc,) a frame with a shorter action has fewer
             set_mask = torch.arange(len(x_C), device=x_C.device)[:, None] < decoded[None]  # (J, Nc)
         memory = self.mar.encode_context(x_C, y_C, y_mask, set_mask)
-        self._memory = None if self.training else memory
+        self._memory = memory if cached else None
         return memory
 
     def mar_vector(self, x_T, y_T=None, y_T_mask=None):
@@ -1019,7 +1020,10 @@ class MetaVLA(nn.Module):
 
     # -- acting -------------------------------------------------------------------------------------------
 
-    @torch.no_grad()
+    # inference_mode, not no_grad: it spares every op autograd's bookkeeping (version counters, view tracking;
+    # docs/benchmarks.md). Its tensors cannot be saved for a backward, and none is: the actions leave as numpy
+    # arrays, and context_memory reuses its cached memory only where no gradient is recorded.
+    @torch.inference_mode()
     def predict_action(self, images, instructions, unnorm_key=None, return_plan=False):
         """Greedy actions for a batch of observations: images uint8 (B, H, W, 3) upright (or one (H, W, 3))
         and instructions (a list, or one string), any size: the pixels are OpenVLA's for that frame (the centre

@@ -475,6 +475,23 @@ def test_batched_predict_action_equals_single_calls(tiny):
         np.testing.assert_allclose(batched[:, d], single[:, d], atol=1e-6, err_msg=f"action dimension {d}")
 
 
+def test_the_memory_predict_action_caches_serves_inference_only(tiny):
+    """predict_action runs in inference mode and caches MAR's memory: a later call without gradient reuses it,
+    and one with a gradient (eval mode) encodes the context again, so its gradients reach the context encoders
+    (as they do in a model that never acted) instead of failing on the cached inference tensors."""
+    model, fresh = mar_model(), mar_model()
+    model.dataset_statistics = tiny.dataset_statistics
+    model.predict_action(np.zeros((64, 64, 3), np.uint8), "pick up the cube")
+    with torch.no_grad():
+        assert model.context_memory() is model.context_memory()
+    x_T = torch.randn(2, 128)
+    for m in (model, fresh):
+        m.mar_vector(x_T)[0].square().sum().backward()
+    grad, want = (m.mar.deterministic.pair_mlp.get_submodule("0").weight.grad for m in (model, fresh))
+    assert grad is not None and grad.abs().sum() > 0
+    torch.testing.assert_close(grad, want, rtol=0, atol=0)
+
+
 def test_predict_action_rejects_bad_images(tiny):
     with pytest.raises(ValueError, match=r"\(B, H, W, 3\)"):
         tiny.predict_action(np.zeros((2, 64, 64), np.uint8), ["a", "b"])
