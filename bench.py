@@ -106,7 +106,8 @@ class Sizes:
     kv_rounds: int
     mar_rounds: int
     mar_calls: int  # predict_action calls of each side per timed round, in turn
-    mar_batch_rounds: int  # the same at evaluate.py's batch of environments
+    mar_batch_rounds: int  # mar_rounds and mar_calls again, at evaluate.py's batch of environments
+    mar_batch_calls: int
     load_llm: mv.LlamaConfig
     load_shard_bytes: int
     load_runs: int
@@ -122,13 +123,15 @@ class Sizes:
 
 
 FULL = Sizes(quick=False, llama_rounds=9, tiny_train_shape=(32, 144), tiny_prefill_shape=(1, 144), big=True,
-             big_rounds=9, kv_rounds=20, mar_rounds=24, mar_calls=20, mar_batch_rounds=16, load_llm=LOAD_LLM,
-             load_shard_bytes=LOAD_SHARD_BYTES, load_runs=3, toy_steps=60, libero_steps=10, eval_trials=2,
-             eval_max_steps=40, eval_rounds=2, train_batch=32, train_rounds=8, train_py_steps=10, gpu_rounds=10)
+             big_rounds=9, kv_rounds=20, mar_rounds=24, mar_calls=20, mar_batch_rounds=16, mar_batch_calls=3,
+             load_llm=LOAD_LLM, load_shard_bytes=LOAD_SHARD_BYTES, load_runs=3, toy_steps=60, libero_steps=10,
+             eval_trials=2, eval_max_steps=40, eval_rounds=2, train_batch=32, train_rounds=8, train_py_steps=10,
+             gpu_rounds=10)
 QUICK = Sizes(quick=True, llama_rounds=3, tiny_train_shape=(4, 64), tiny_prefill_shape=(1, 64), big=False,
-              big_rounds=0, kv_rounds=5, mar_rounds=10, mar_calls=2, mar_batch_rounds=3, load_llm=LOAD_LLM_QUICK,
-              load_shard_bytes=10**7, load_runs=1, toy_steps=5, libero_steps=2, eval_trials=1, eval_max_steps=5,
-              eval_rounds=1, train_batch=8, train_rounds=2, train_py_steps=0, gpu_rounds=3)
+              big_rounds=0, kv_rounds=5, mar_rounds=10, mar_calls=2, mar_batch_rounds=3, mar_batch_calls=3,
+              load_llm=LOAD_LLM_QUICK, load_shard_bytes=10**7, load_runs=1, toy_steps=5, libero_steps=2,
+              eval_trials=1, eval_max_steps=5, eval_rounds=1, train_batch=8, train_rounds=2, train_py_steps=0,
+              gpu_rounds=3)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -459,13 +462,12 @@ def mar_overhead(sizes: Sizes, hw: dict) -> list:
     images, instructions = random_images(GPU_BATCH, model.config.image_size), [INSTRUCTION] * GPU_BATCH
     with_mar = lambda: model.predict_action(images, instructions)  # noqa: E731
     without = lambda: twin.predict_action(images, instructions)  # noqa: E731
-    batch_calls = 3
-    o, b, r = paired(with_mar, without, sizes.mar_batch_rounds, warmup=2, calls=batch_calls)
+    o, b, r = paired(with_mar, without, sizes.mar_batch_rounds, warmup=2, calls=sizes.mar_batch_calls)
     slower = [1 / x for x in r]
     rows.append(row(f"mar_overhead/tiny predict_action, batch {GPU_BATCH}", o * 1e3, b * 1e3, "ms", slower,
                     "with / without MAR (time)", hw["cpu"], None,
                     f"overhead {100 * (statistics.median(slower) - 1):+.1f} %; evaluate.py's {GPU_BATCH} environments "
-                    f"per worker in one call; rounds of {batch_calls} calls"))
+                    f"per worker in one call; rounds of {sizes.mar_batch_calls} calls"))
     return rows
 
 
