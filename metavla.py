@@ -28,6 +28,7 @@ size, P patches, A action dims, V vocabulary, dm MAR vector width.
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -1295,10 +1296,13 @@ LLM_PREFIX = "language_model.model."
 def openvla_text_config(cfg: dict, shapes: dict, where) -> dict:
     """config.json's `text_config` with its absent fields filled, as transformers' LlamaConfig fields.
 
-    Sizes the weights fix (vocabulary, width, MLP width, depth) are read from the tensors when absent; a
-    present one must agree with them. The heads come from `llm_backbone_id`'s backbone where it names one
-    we know, else from LlamaConfig's default (32) as OpenVLAConfig would; the norm eps and RoPE base from
-    LlamaConfig's defaults. A wrong head count then fails in the key table, naming the k_proj key.
+    OpenVLAConfig builds its text config as `LlamaConfig(**text_config)` (prismatic/extern/hf/
+    configuration_prismatic.py): a value present in `text_config` wins, and `llm_backbone_id` sets no size. So
+    here too: sizes the weights fix (vocabulary, width, MLP width, depth) are read from the tensors when absent,
+    and a present one must agree with them; absent heads come from `llm_backbone_id`'s backbone where it names one
+    we know, else from LlamaConfig's default (32); a present head count that differs from the backbone's is used,
+    with a warning. The norm eps and RoPE base come from LlamaConfig's defaults. A wrong head count then fails in
+    the key table, naming the k_proj key.
     """
     text = dict(cfg["text_config"])
     for key in (f"{LLM_PREFIX}embed_tokens.weight", f"{LLM_PREFIX}layers.0.mlp.gate_proj.weight"):
@@ -1311,13 +1315,13 @@ def openvla_text_config(cfg: dict, shapes: dict, where) -> dict:
                 "num_hidden_layers": (max(layers) + 1, "layers in the weights")}
     for field_name, (value, what) in measured.items():
         if field_name in text and text[field_name] != value:
-            raise loading.CheckpointError(f"{where}: text_config '{field_name}' is {text[field_name]}, but the weights have "
-                                  f"{value} ({what})")
+            raise loading.CheckpointError(f"{where}: text_config '{field_name}' is {text[field_name]}, but the weights "
+                                          f"have {value} ({what})")
         text[field_name] = value
     heads = LLM_BACKBONE_HEADS.get(cfg.get("llm_backbone_id"))
     if heads is not None and text.get("num_attention_heads", heads) != heads:
-        raise loading.CheckpointError(f"{where}: text_config 'num_attention_heads' is {text['num_attention_heads']}, but "
-                              f"llm_backbone_id {cfg['llm_backbone_id']!r} has {heads}")
+        warnings.warn(f"{where}: text_config 'num_attention_heads' is {text['num_attention_heads']}, llm_backbone_id "
+                      f"{cfg['llm_backbone_id']!r} has {heads}; using text_config's, as OpenVLAConfig does", stacklevel=2)
     if heads is not None:
         text.setdefault("num_attention_heads", heads)
     return {**LLAMA_CONFIG_DEFAULTS, **text}

@@ -19,6 +19,7 @@ import json
 import re
 import shutil
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -202,11 +203,36 @@ def test_a_fully_written_text_config_with_grouped_query_attention_loads(tmp_path
     torch.testing.assert_close(ours, of.reference_forward(tmp_path / "full", pv, ids), rtol=0, atol=1e-3)
 
 
+def test_a_text_config_as_openvlas_save_pretrained_writes_it_loads_with_its_own_sizes(tmp_path):
+    """OpenVLAConfig + save_pretrained on a 3-layer, 4-head Llama writes every size into text_config while
+    llm_backbone_id still says llama2-7b-pure (32 heads). OpenVLA's from_pretrained uses text_config's sizes
+    (`LlamaConfig(**text_config)`); so do we, with a warning that the backbone id disagrees."""
+    info = of.make_openvla_checkpoint(tmp_path / "saved", seed=2, llm_hidden=64, llm_layers=3, llm_heads=4,
+                                      llm_kv_heads=4, full_text_config=True, llm_backbone_id="llama2-7b-pure")
+    config = json.loads((tmp_path / "saved" / "config.json").read_text())
+    assert config["llm_backbone_id"] == "llama2-7b-pure" and config["text_config"]["num_attention_heads"] == 4
+    with pytest.warns(UserWarning, match=r"text_config 'num_attention_heads' is 4, llm_backbone_id 'llama2-7b-pure' has 32"):
+        model = load_ours(tmp_path / "saved")
+    assert (model.config.llm.heads, model.config.llm.layers, model.config.llm.hidden) == (4, 3, 64)
+    g = torch.Generator().manual_seed(6)
+    pv = torch.randn(1, 6, info["image_size"], info["image_size"], generator=g)
+    ids = torch.tensor([of.reference_prompt_ids(tmp_path / "saved", INSTRUCTIONS[1])])
+    with torch.no_grad():
+        ours = model(pv, ids).logits.float()
+    torch.testing.assert_close(ours, of.reference_forward(tmp_path / "saved", pv, ids), rtol=0, atol=1e-3)
+
+
+def test_the_released_minimal_text_config_loads_without_a_warning(ckpt_dir):
+    """openvla-7b's four-field text_config: heads from llm_backbone_id (32), sizes from the weights."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = load_ours(ckpt_dir)
+    assert model.config.llm.heads == 32 and model.config.llm.hidden == 128
+
+
 @pytest.mark.parametrize("edit, pattern", [
     ({"text_config": {"hidden_size": 4096}}, r"config\.json: text_config 'hidden_size' is 4096, but the weights have 128"),
     ({"text_config": {"num_hidden_layers": 32}}, r"'num_hidden_layers' is 32, but the weights have 2"),
-    ({"text_config": {"num_attention_heads": 16}, "llm_backbone_id": "llama2-7b-pure"},
-     r"'num_attention_heads' is 16, but llm_backbone_id 'llama2-7b-pure' has 32"),
     ({"llm_backbone_id": "llama2-13b-pure"}, r"config\.json: text_config: .*heads 40"),  # 13B's 40 heads: 128 / 40
 ])
 def test_config_fields_that_contradict_the_weights_are_named(edit, pattern, ckpt_dir, tmp_path):
