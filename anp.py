@@ -203,8 +203,9 @@ class MARMemory:
     """Everything that depends only on the context: S sets of Nc pairs. The VLA caches it at inference, so that a
     query costs g(x_T), one attention over projected keys and values, and the block's output layers."""
 
-    k: torch.Tensor  # (S, nh, Nc, hs) cross-attention keys: k_proj(g(x_C)), per head
-    v: torch.Tensor  # (S, nh, Nc, hs) its values: v_proj(r_C), r_C the self-attended context reps
+    k: torch.Tensor | None  # (S, nh, Nc, hs) cross-attention keys: k_proj(g(x_C)), per head; None for the NP
+    v: torch.Tensor  # (S, nh, Nc, hs) its values: v_proj(r_C), r_C the self-attended context reps; the NP: its
+    # r_T = mean_i r_Ci, (S, 1, C), the same for every target
     set_mask: torch.Tensor  # (S, Nc) bool, True = a real context pair
     prior_mu: torch.Tensor | None = None  # (S, dz) mean of q(z | s̄_C); stochastic path only
     prior_sigma: torch.Tensor | None = None  # (S, dz)
@@ -221,7 +222,7 @@ class MARMemory:
     def at(self, j: int) -> MARMemory:
         """Set j alone (S = 1): the memory one decoded position reads."""
         pick = slice(j, j + 1)
-        return MARMemory(self.k[pick], self.v[pick], self.set_mask[pick],
+        return MARMemory(None if self.k is None else self.k[pick], self.v[pick], self.set_mask[pick],
                          None if self.prior_mu is None else self.prior_mu[pick],
                          None if self.prior_sigma is None else self.prior_sigma[pick])
 
@@ -231,14 +232,17 @@ class MAR(nn.Module):
 
     The paper's "MAR latent dimension 2048" (7B) is `hidden` here, and `latent_dim` with the
     stochastic path (our reading: the paper's default MAR is deterministic yet lists that width).
+    `attentive=False` is the Neural Process in its place (the baseline the ANP paper improves on): no
+    attention, r_T = mean_i MLP([x_Ci ; y_Ci]) for every target, so it cannot pick the pairs that matter.
     """
 
-    def __init__(self, x_dim, y_dim=Y_WIDTH, hidden=128, latent_dim=128, n_heads=8, stochastic=False):
+    def __init__(self, x_dim, y_dim=Y_WIDTH, hidden=128, latent_dim=128, n_heads=8, stochastic=False,
+                 attentive=True):
         super().__init__()
-        self.x_dim, self.y_dim, self.stochastic = x_dim, y_dim, stochastic
+        self.x_dim, self.y_dim, self.stochastic, self.attentive = x_dim, y_dim, stochastic, attentive
         pair_dim = x_dim + 2 * y_dim  # [x ; y * y_mask ; y_mask]
-        self.deterministic = DeterministicPath(x_dim, pair_dim, hidden, n_heads)
-        self.latent = LatentPath(pair_dim, hidden, latent_dim, n_heads) if stochastic else None
+        self.deterministic = DeterministicPath(x_dim, pair_dim, hidden, n_heads, attentive)
+        self.latent = LatentPath(pair_dim, hidden, latent_dim, n_heads, attentive) if stochastic else None
         self.out_dim = hidden + latent_dim if stochastic else hidden  # m = [r_T ; z] or r_T
 
     def _pairs(self, x, y, y_mask):
@@ -279,8 +283,11 @@ class MAR(nn.Module):
         x_C = torch.where(set_mask[..., None], x_C, 0)
         pairs_C = torch.where(set_mask[..., None], self._pairs(x_C, y_C, y_mask), 0)  # (S, Nc, pair_dim)
         r_C, k_C = self.deterministic.encode(x_C, pairs_C, set_mask)  # (S, Nc, C) each
-        # (S, nh, Nc, hs) each, laid out contiguously: every query reads them whole (the same numbers as the views)
-        k, v = (t.contiguous() for t in self.deterministic.cross_attn.project_kv(k_C, r_C))
+        if self.attentive:
+            # (S, nh, Nc, hs) each, laid out contiguously: every query reads them whole (the same numbers as views)
+            k, v = (t.contiguous() for t in self.deterministic.cross_attn.project_kv(k_C, r_C))
+        else:  # the NP: one r_T per set, whatever the query
+            k, v = None, masked_mean(r_C, set_mask)[:, None]  # v (S, 1, C)
         if self.latent is None:
             return MARMemory(k, v, set_mask)
         prior = self.latent(pairs_C, set_mask)  # q(z | s̄_C)
@@ -297,13 +304,16 @@ class MAR(nn.Module):
         uses the batch. Otherwise (eval, or no y_T) z = prior mean and kl = None.
         """
         one = x_T.dim() == 2
-        S = memory.k.shape[0]
+        S = memory.v.shape[0]
         if x_T.shape[1:] != ((self.x_dim,) if one and S == 1 else (S, self.x_dim)):
             raise ValueError(f"MAR expects x_T (B, {self.x_dim}) or (B, S, {self.x_dim}) with S = {S} context "
                              f"sets, got {tuple(x_T.shape)}")
         B = x_T.shape[0]
         queries = x_T[None] if one else x_T.transpose(0, 1)  # (S, B, x_dim): set j's queries
-        r_T = self.deterministic.query_projected(queries, memory.k, memory.v, memory.key_mask)  # (S, B, C)
+        if memory.k is None:  # the NP's mean, the same for every query
+            r_T = memory.v.expand(-1, B, -1)  # (S, B, C)
+        else:
+            r_T = self.deterministic.query_projected(queries, memory.k, memory.v, memory.key_mask)  # (S, B, C)
         if self.latent is None:
             m, kl = r_T, None
         else:
@@ -321,6 +331,8 @@ class MAR(nn.Module):
     def attention(self, x_T, memory):
         """What each query reads: the cross-attention's weights over the context pairs, averaged over heads.
         x_T as in `forward` -> (B, Nc), or (B, S, Nc)."""
+        if memory.k is None:
+            raise ValueError("MAR.attention: an NP (attentive=False) has no attention to look at")
         one = x_T.dim() == 2
         queries = x_T[None] if one else x_T.transpose(0, 1)  # (S, B, x_dim), as in `forward`
         w = self.deterministic.cross_attn.weights(self.deterministic.key_query_mlp(queries), memory.k,

@@ -832,7 +832,7 @@ def _resize_uint8(images: np.ndarray, shape) -> np.ndarray:  # (n, h, w, 3) -> (
     return x.round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
 
 
-def _make_batch(parts: list, width: int) -> Batch:
+def make_batch(parts: list, width: int) -> Batch:
     """parts: [(dataset or view, positions)] -> one Batch; images of another size are resized to the first's."""
     images, instructions, actions, masks, names, tasks, indices = [], [], [], [], [], [], []
     for ds, positions in parts:
@@ -913,7 +913,7 @@ class TargetBank:
         starts = np.concatenate([[0], np.cumsum(self.sizes)])
         which = np.searchsorted(starts, picked, side="right") - 1  # (B,) dataset of each position
         parts = [(self.datasets[k], np.asarray(picked)[which == k] - starts[k]) for k in np.unique(which)]
-        return _make_batch(parts, self.width)
+        return make_batch(parts, self.width)
 
     def _task_batch(self) -> Batch:
         rng = np.random.default_rng([self.seed, self.batches, self.rank])
@@ -922,7 +922,7 @@ class TargetBank:
         for t in rng.integers(len(self.tasks), size=self.batch_size):
             k, positions = self.tasks[t]
             picks.setdefault(k, []).append(positions[rng.integers(len(positions))])
-        return _make_batch([(self.datasets[k], np.array(p)) for k, p in sorted(picks.items())], self.width)
+        return make_batch([(self.datasets[k], np.array(p)) for k, p in sorted(picks.items())], self.width)
 
     def state_dict(self) -> dict:
         return {"epoch": self.epoch, "cursor": self.cursor, "batches": self.batches, "seed": self.seed,
@@ -958,7 +958,7 @@ class ContextBank:
         rng = np.random.default_rng([self.seed, self.draws])
         parts = [(d, rng.choice(len(d), size=self.b_C, replace=len(d) < self.b_C)) for d in self.datasets.values()]
         self.draws += 1
-        return _make_batch(parts, self.y_width)
+        return make_batch(parts, self.y_width)
 
     def state_dict(self) -> dict:
         return {"draws": self.draws, "seed": self.seed, "b_C": self.b_C, "tasks": list(self.datasets)}

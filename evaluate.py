@@ -161,8 +161,14 @@ def import_libero():
 
 
 @lru_cache(maxsize=None)
-def open_benchmark(suite: str):
-    """The suite object with LIBERO's benchmark API (`n_tasks`, `get_task(i)`, `get_task_init_states(i)`)."""
+def open_benchmark(suite: str, world: str = "toy"):
+    """The suite object with LIBERO's benchmark API (`n_tasks`, `get_task(i)`, `get_task_init_states(i)`).
+    `world`: "toy", or a toy_controls world and its fact as "hidden-goal:0,2,1,0" (RunSpec.world)."""
+    if world != "toy":
+        import toy_controls
+
+        name, fact = world.split(":", 1)
+        return toy_controls.WorldBenchmark(name, fact)
     if suite in LIBERO_SUITES:
         benchmark = import_libero()[0]
         with contextlib.redirect_stdout(sys.stderr):
@@ -170,10 +176,10 @@ def open_benchmark(suite: str):
     return toy_world.toy_benchmark(suite)
 
 
-def instruction_for(suite: str, task_id: int, wrong_instruction: bool = False) -> str:
+def instruction_for(suite: str, task_id: int, wrong_instruction: bool = False, world: str = "toy") -> str:
     """The task's instruction (OpenVLA uses task.language, not the BDDL's own wording); with
     wrong_instruction, the instruction of the next task of the suite that reads differently."""
-    bench = open_benchmark(suite)
+    bench = open_benchmark(suite, world)
     own = bench.get_task(task_id).language
     if not wrong_instruction:
         return own
@@ -233,8 +239,8 @@ class TaskEnv:
     uint8 (S, S, 3) upright, "frame": the upright render (videos)}.
     """
 
-    def __init__(self, suite: str, task_id: int, image_size: int | None):
-        bench = open_benchmark(suite)
+    def __init__(self, suite: str, task_id: int, image_size: int | None, world: str = "toy"):
+        bench = open_benchmark(suite, world)
         self.suite, self.task_id = suite, task_id
         self.init_states = bench.get_task_init_states(task_id)
         if suite in LIBERO_SUITES:
@@ -291,7 +297,8 @@ class VLAPolicy:
     """MetaVLA.predict_action, batched over a worker's environments, plus the gripper post-processing."""
 
     def __init__(self, checkpoint: str, device: str, unnorm_key: str | None = None, mar: str = "on",
-                 context: str = "trained", seed: int = DEFAULT_SEED, data: str | None = None):
+                 context: str = "trained", seed: int = DEFAULT_SEED, data: str | None = None,
+                 memory_world: str = "toy"):
         from metavla import MetaVLA
 
         self.model = MetaVLA.from_pretrained(checkpoint, device=device).eval()
@@ -300,6 +307,13 @@ class VLAPolicy:
         if (mar == "off" or context != "trained") and self.model.mar is None:
             flag = "--mar off" if mar == "off" else f"--context {context}"
             raise EvalError(f"{flag}: {checkpoint} has no MAR (an SFT checkpoint), so there is no context to take apart")
+        if memory_world != "toy" and self.model.mar is not None:  # a toy_controls world: the memory under its fact
+            import toy_controls
+
+            try:
+                toy_controls.world_memory(self.model, Path(checkpoint).parent, *memory_world.split(":", 1), seed)
+            except toy_controls.ControlError as e:
+                raise EvalError(str(e)) from None
         if context == "shuffled":
             self.model.shuffle_context(seed)
         if context == "redraw":
@@ -348,7 +362,12 @@ class ExpertPolicy:
         for env, step in zip(batch["env"], batch["step"]):
             if step == 0 or id(env) not in self._experts:
                 self._experts[id(env)] = self._make()
-            out.append(np.asarray(self._experts[id(env)].act(env), dtype=np.float64))
+            action = np.asarray(self._experts[id(env)].act(env), dtype=np.float64)
+            if getattr(env, "transform_name", None):  # hidden-embodiment: the expert knows c (its own inverse)
+                import toy_controls
+
+                action = toy_controls.transform(action, env.transform_name)
+            out.append(action)
         return np.stack(out)
 
 
@@ -356,7 +375,8 @@ def make_policy(spec: "RunSpec"):
     """A policy that cannot be built fails the whole run (one line), not each episode."""
     try:
         return ExpertPolicy() if spec.policy == "expert" else VLAPolicy(spec.checkpoint, spec.device, spec.unnorm_key,
-                                                                       spec.mar, spec.context, spec.seed, spec.data)
+                                                                       spec.mar, spec.context, spec.seed, spec.data,
+                                                                       spec.memory_world)
     except EvalError:
         raise
     except Exception as e:
@@ -387,12 +407,17 @@ class RunSpec:
     context: str = "trained"  # "shuffled": the memory's actions permuted across its pairs (MetaVLA.shuffle_context);
     # "redraw": a draw of the run's context bank that training never made (train.fresh_context)
     data: str | None = None  # --context redraw: the run's data directory, if it moved
+    world: str = "toy"  # a toy_controls world with the environment's fact, "hidden-goal:0,2,1,0"
+    memory_world: str = "toy"  # the same world with the memory's fact (--memory-fact)
 
     def run_fields(self, suite: str) -> dict:
         """What a result line records about the run, so that a resume cannot mix runs."""
-        return {"policy": self.policy, "checkpoint": self.checkpoint, "weights": self.weights,
-                "wrong_instruction": self.wrong_instruction, "seed": self.seed, "mar": self.mar, "context": self.context,
-                "max_steps": episode_limit(suite, self.max_steps)}
+        fields = {"policy": self.policy, "checkpoint": self.checkpoint, "weights": self.weights,
+                  "wrong_instruction": self.wrong_instruction, "seed": self.seed, "mar": self.mar,
+                  "context": self.context, "max_steps": episode_limit(suite, self.max_steps)}
+        if self.world != "toy":
+            fields.update(world=self.world, memory_world=self.memory_world)
+        return fields
 
 
 def weights_stamp(checkpoint: str) -> str:
@@ -470,12 +495,12 @@ def run_episodes(spec: RunSpec, episodes: list, emit, policy=None):
         slot.limit = episode_limit(suite, spec.max_steps)
         slot.frames = [] if spec.video_dir and trial < spec.video_trials else None
         try:
-            slot.instruction = instruction_for(suite, task, spec.wrong_instruction)
+            slot.instruction = instruction_for(suite, task, spec.wrong_instruction, spec.world)
             if slot.env is None or (slot.env.suite, slot.env.task_id) != (suite, task):
                 if slot.env is not None:
                     slot.env.close()
                     slot.env = None
-                slot.env = TaskEnv(suite, task, policy.image_size)
+                slot.env = TaskEnv(suite, task, policy.image_size, spec.world)
             slot.obs = slot.env.reset(trial)
         except Exception as e:
             return finish(slot, False, f"reset: {one_line(e)}", broken_env=True)
@@ -600,7 +625,7 @@ def write_media(frames: list, video_dir: str, record: dict) -> dict:
     return {"video": f"{stem}.mp4", "grid": f"{stem}.png"}
 
 
-def summarize(records: list) -> dict:
+def summarize(records: list, world: str = "toy") -> dict:
     """Success rates over all episodes, per suite and per task; errors count as episodes that did not
     succeed (as upstream counts them) and are also reported on their own."""
     def rate(rs):
@@ -612,7 +637,7 @@ def summarize(records: list) -> dict:
     out["suites"] = {su: rate([r for r in records if r["suite"] == su]) for su in suites}
     tasks = dict.fromkeys((r["suite"], r["task"]) for r in records)
     out["tasks"] = {f"{su}/{t}": {**rate([r for r in records if (r["suite"], r["task"]) == (su, t)]),
-                                  "instruction": instruction_for(su, t)} for su, t in tasks}
+                                  "instruction": instruction_for(su, t, world=world)} for su, t in tasks}
     return out
 
 
@@ -695,7 +720,8 @@ def run_parallel(spec: RunSpec, episodes: list, workers: int, handle, target=Non
                         handle(("done", {"suite": suite, "task": task, "trial": trial, "success": False, "steps": 0,
                                          "error": f"worker process died (exit code {procs[i].exitcode})",
                                          "seconds": 0.0,
-                                         "instruction": instruction_for(suite, task, spec.wrong_instruction),
+                                         "instruction": instruction_for(suite, task, spec.wrong_instruction,
+                                                                        spec.world),
                                          **spec.run_fields(suite)}))
     finally:
         for p in (p for p in procs if p.pid is not None):
@@ -716,7 +742,7 @@ def parse_suites(text: str) -> list:
     return list(dict.fromkeys(suites))
 
 
-def parse_tasks(text: str | None, suites: list) -> dict:
+def parse_tasks(text: str | None, suites: list, world: str = "toy") -> dict:
     """{suite: [task ids]}; --tasks applies to every suite and must be valid in each."""
     try:
         ids = None if text is None else list(dict.fromkeys(int(t) for t in text.split(",")))
@@ -724,7 +750,7 @@ def parse_tasks(text: str | None, suites: list) -> dict:
         raise EvalError(f"--tasks: expected comma-separated task indices like 0,3,7, got {text!r}") from None
     out = {}
     for suite in suites:
-        n = open_benchmark(suite).n_tasks
+        n = open_benchmark(suite, world).n_tasks
         out[suite] = list(range(n)) if ids is None else ids
         if any(not 0 <= t < n for t in out[suite]):
             raise EvalError(f"--tasks: {suite} has tasks 0..{n - 1}, got {text}")
@@ -767,6 +793,12 @@ def build_parser() -> argparse.ArgumentParser:
            "draw from the run's context bank, re-encoded by the checkpoint")
     a("--data", metavar="DIR", help="with --context redraw: the run's data directory, if not where its "
                                     "train_config.json says")
+    a("--world", default="toy", help="toy (default), or a toy world where only the context tells the right action: "
+                                     "hidden-embodiment, hidden-goal (toy_controls.py; its suite is toy_goal)")
+    a("--fact", metavar="F", help="with --world: the environment's fact, a transform (hidden-embodiment: identity, "
+                                  "flip-x, flip-y, flip-xy) or each object's destination (hidden-goal: e.g. 0,2,1,0)")
+    a("--memory-fact", metavar="F", help="with --world: the fact the context memory is drawn under (default --fact; "
+                                         "another one: a mismatched memory)")
     return p
 
 
@@ -777,7 +809,33 @@ def default_results_path(args, suites_text: str) -> Path:
     tag += f"_max{args.max_steps}" if args.max_steps is not None else ""
     tag += "_mar-off" if args.mar == "off" else ""
     tag += f"_context-{args.context}" if args.context != "trained" else ""
+    tag += f"_{args.world}-{args.fact}" if args.world != "toy" else ""
+    tag += f"_memory-{args.memory_fact}" if args.memory_fact not in (None, args.fact) else ""
     return Path("eval_results") / f"{tag}.jsonl"
+
+
+def check_world_flags(args, suites: list) -> tuple[str, str]:
+    """--world, --fact, --memory-fact -> RunSpec's world and memory_world ("toy", or "world:fact")."""
+    import toy_controls
+
+    if args.world == "toy":
+        if args.fact is not None or args.memory_fact is not None:
+            raise EvalError("--fact and --memory-fact name a fact of a --world (hidden-embodiment, hidden-goal)")
+        return "toy", "toy"
+    try:
+        toy_controls.check_world(args.world)
+        if args.fact is None:
+            raise toy_controls.ControlError(f"--world {args.world}: give --fact, one of "
+                                            f"{', '.join(toy_controls.eval_facts(args.world))} (or another)")
+        toy_controls.parse_fact(args.world, args.fact)
+        toy_controls.parse_fact(args.world, args.memory_fact or args.fact)
+    except toy_controls.ControlError as e:
+        raise EvalError(str(e)) from None
+    if suites != [toy_controls.SUITE]:
+        raise EvalError(f"--world {args.world} varies {toy_controls.SUITE}: give --suite {toy_controls.SUITE}")
+    if args.context == "redraw":
+        raise EvalError("--context redraw with --world: the memory is always a new draw, under --memory-fact")
+    return f"{args.world}:{args.fact}", f"{args.world}:{args.memory_fact or args.fact}"
 
 
 def evaluate(argv=None) -> dict:
@@ -793,6 +851,7 @@ def evaluate(argv=None) -> dict:
         raise EvalError(f"--data {args.data}: only --context redraw reads data (the memory is the checkpoint's otherwise)")
     if args.policy == "expert" and (args.mar != "on" or args.context != "trained"):
         raise EvalError("--mar and --context take apart a checkpoint's MAR; --policy expert has none")
+    world, memory_world = check_world_flags(args, suites)
     if args.policy == "expert":
         if any(s in LIBERO_SUITES for s in suites):
             raise EvalError("--policy expert: the scripted expert exists only in the toy world (toy_* suites)")
@@ -809,9 +868,9 @@ def evaluate(argv=None) -> dict:
         if not (Path(checkpoint) / "config.json").is_file():
             raise EvalError(f"--checkpoint: {checkpoint} has no config.json")
     try:
-        tasks = parse_tasks(args.tasks, suites)
+        tasks = parse_tasks(args.tasks, suites, world)
         for suite in suites:
-            n_states = min(len(open_benchmark(suite).get_task_init_states(t)) for t in tasks[suite])
+            n_states = min(len(open_benchmark(suite, world).get_task_init_states(t)) for t in tasks[suite])
             if args.trials > n_states:
                 raise EvalError(f"--trials: {suite} has {n_states} initial states per task, got {args.trials}")
     except EvalError:
@@ -828,7 +887,7 @@ def evaluate(argv=None) -> dict:
     spec = RunSpec(args.policy, checkpoint, device, args.seed, args.max_steps, args.wrong_instruction, args.unnorm_key,
                    args.envs_per_worker, args.video_dir, args.video_trials, threads,
                    weights=weights_stamp(checkpoint) if checkpoint else None, mar=args.mar, context=args.context,
-                   data=args.data)
+                   data=args.data, world=world, memory_world=memory_world)
     episodes = [(s, t, k) for s in suites for t in tasks[s] for k in range(args.trials)]
     results = Path(args.results) if args.results else default_results_path(args, args.suite)
     expected = {ep: spec.run_fields(ep[0]) for ep in episodes}
@@ -836,7 +895,7 @@ def evaluate(argv=None) -> dict:
     pending = [ep for ep in episodes if ep not in done]
     records = {ep: done[ep] for ep in episodes if ep in done}
     run_all(spec, pending, records, results, args.workers, len(episodes))
-    summary = summarize([records[ep] for ep in episodes if ep in records])
+    summary = summarize([records[ep] for ep in episodes if ep in records], world)
     summary["missing"] = len(episodes) - len(records)
     summary["results"] = str(results)
     print(format_table(summary))

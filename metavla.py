@@ -135,6 +135,9 @@ class MetaVLAConfig:
     # "once" is the default: at toy scale the two measured within the seeds' spread of each other
     # (docs/table1.md), and once costs one MAR query per action rather than one per decoded token.
     mar_reading: str = "once"
+    # False: a Neural Process's mean over the context in place of MAR's attention (anp.MAR, attentive), the
+    # baseline that shows what selecting pairs is worth
+    mar_attentive: bool = True
     # LoRA adapters on the backbone's linear layers (0 = none); stored so a LoRA checkpoint reloads as is.
     lora_rank: int = 0
     lora_alpha: float = 0.0  # 0 = OpenVLA's min(rank, 16)
@@ -758,7 +761,7 @@ class MetaVLA(nn.Module):
 
         c = self.config
         self.mar = anp.MAR(c.llm.hidden, y_dim=c.mar_y_width, hidden=c.mar_hidden, latent_dim=c.mar_latent,
-                           n_heads=c.mar_heads, stochastic=c.mar_stochastic)
+                           n_heads=c.mar_heads, stochastic=c.mar_stochastic, attentive=c.mar_attentive)
         # The widened LM head [W | W_m] applied to [h ; m]: W_m starts at zero, so at step 0 MetaVLA
         # computes exactly its backbone's logits (docs/design.md, "MAR's head").
         self.mar_head = nn.Linear(self.mar.out_dim, c.llm.vocab_size, bias=False)

@@ -57,6 +57,7 @@ import evaluate
 import loading
 import loop
 import metavla as mv
+import toy_controls
 import toy_curriculum
 import toy_world
 
@@ -99,6 +100,9 @@ class TrainConfig:
     # toy_curriculum.PLAN_LAYOUTS[n] (5: gripper x, y, the kind of object it heads for, that object's x, y); 0 = the
     # action alone, as OpenVLA
     filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (OpenVLA regenerate_libero_dataset.py)
+    # a toy world where only the context tells the right action (toy_controls.WORLDS): hidden-embodiment,
+    # hidden-goal; its targets are the varied toy_goal alone. "toy": the toy suites as they are
+    world: str = "toy"
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
     log_every: int = 10
@@ -150,6 +154,9 @@ class TrainConfig:
         if not 0.0 < self.context_fraction < 1.0:
             raise ValueError(f"--context-fraction must be in (0, 1), got {self.context_fraction}")
         toy_world.aux_tasks(self.aux)  # raises on an unknown --aux setting
+        toy_controls.check_world(self.world)
+        if self.world != "toy" and (self.data or self.each):
+            raise ValueError(f"--world {self.world} varies the toy world's {toy_controls.SUITE}: it takes no --data or --each")
         if self.aux_data and self.aux != "none":  # both name the auxiliary tasks: silently dropping one would surprise
             raise ValueError(f"--aux {self.aux} and --aux-data {self.aux_data}: give one (--aux picks toy auxiliary "
                              "tasks, --aux-data takes every dataset in a directory)")
@@ -167,7 +174,7 @@ class TrainConfig:
 
 # Model fields that may be set from the command line (MAR sizes, image pipeline); the architecture
 # itself comes from `--tiny` or from the checkpoint given by `--init`.
-MODEL_FLAGS = ("mar_hidden", "mar_latent", "mar_heads", "mar_reading", "center_crop")
+MODEL_FLAGS = ("mar_hidden", "mar_latent", "mar_heads", "mar_reading", "mar_attentive", "center_crop")
 # Fields that may differ between a run and its `--resume` (everything else must match the checkpoint).
 RESUMABLE = {"max_steps", "save_every", "log_every", "eval_trials", "eval_every", "curve_trials", "out", "merge_lora"}
 
@@ -178,7 +185,8 @@ class TrainError(ValueError):
 
 # train.py's own errors, each printed as one line by `main`: this file's, the toy curriculum's, the data's, a
 # checkpoint's, and the closing evaluation's
-ERRORS = (TrainError, toy_curriculum.CurriculumError, data.DataError, loading.CheckpointError, evaluate.EvalError)
+ERRORS = (TrainError, toy_curriculum.CurriculumError, data.DataError, loading.CheckpointError, evaluate.EvalError,
+          toy_controls.ControlError)
 
 
 @contextlib.contextmanager
@@ -253,6 +261,8 @@ def flag_help() -> dict:
         "plan_tokens": "toy world only: tokens of a plan named before each action: 0 (none), "
                        + ", ".join(f"{n} ({what})" for n, what in toy_curriculum.PLAN_LAYOUTS.items()),
         "filter_noops": "drop OpenVLA's no-op actions while reading the target suites",
+        "world": f"{' | '.join(toy_controls.WORLDS)}: a toy world where only the context tells the right action "
+                 "(toy_controls.py); its targets are the varied toy_goal",
         "seed": "seed of the weights, the banks, the splits and the augmentation",
         "save_every": "save a resumable checkpoint every N steps (0 = only at the end)",
         "log_every": "steps per metrics.jsonl row and progress-bar update",
@@ -265,6 +275,7 @@ def flag_help() -> dict:
         "mar_hidden": "MAR's width (paper: 2048)",
         "mar_latent": "the stochastic path's latent size dz (paper: 2048)",
         "mar_heads": "MAR's attention heads",
+        "mar_attentive": "MAR's attention (default); --no-mar-attentive: a Neural Process's mean over the context instead",
         "mar_reading": f"where MAR reads: {' or '.join(mv.MAR_READINGS)} (once: one query before the action, its W_m m "
                        "added at every position; per-position: a query at each decoded token, keys from the same "
                        "position of the context frames)",
@@ -357,7 +368,7 @@ def load_suites(cfg: TrainConfig, tiny: bool):
                 raise TrainError(f"--aux {cfg.aux}: no demos for auxiliary task {name!r} ({file} is missing)")
             aux[name] = data.LiberoSuite(file)
     same_frame_size(root, suites, "--aux-data" if cfg.aux_data else "--aux", aux)
-    return suites, aux
+    return toy_controls.world_suites(cfg.world, suites), aux
 
 
 def same_frame_size(root: Path, suites: dict, aux_flag: str, aux: dict) -> None:
@@ -373,15 +384,25 @@ def same_frame_size(root: Path, suites: dict, aux_flag: str, aux: dict) -> None:
 
 
 def target_suites(cfg: TrainConfig, suites: dict) -> dict:
-    """The suites a run learns (and is evaluated on): all in-domain suites, or the one of `--each`."""
+    """The suites a run learns (and is evaluated on): all in-domain suites, the one of `--each`, or a --world's."""
+    if cfg.world != "toy":
+        return {toy_controls.SUITE: suites[toy_controls.SUITE]}
     return {cfg.each: suites[cfg.each]} if cfg.each else suites
+
+
+def curriculum_suites(cfg: TrainConfig, suites: dict) -> dict:
+    """The suites stage 0 (and stage 1) learn from: the targets; a --world's run all four toy suites, so that its
+    tower is the tiny run's."""
+    return suites if cfg.world != "toy" else target_suites(cfg, suites)
 
 
 def make_banks(cfg: TrainConfig, suites: dict, aux: dict, rank: int, world: int):
     """The paper's two banks (sec. 3.2.2). MetaVLA: each in-domain suite split into target and context
     demos; the context bank holds the context splits plus the auxiliary tasks. SFT: the same target demos
     (--full-data: whole suites), auxiliary tasks as extra targets, no context bank. So SFT and MetaVLA
-    differ in the recipe, not in the demonstrations they imitate."""
+    differ in the recipe, not in the demonstrations they imitate. A --world has banks of its own (toy_controls)."""
+    if cfg.world != "toy":
+        return toy_controls.make_banks(cfg.world, cfg, suites, aux, rank, world)
     chosen = target_suites(cfg, suites)
     splits = {name: data.split_demos(ds, cfg.context_fraction, cfg.seed) for name, ds in suites.items()}
     sampling = cfg.sampling(bool(aux))
@@ -417,7 +438,8 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
     if model.config.plan_tokens != cfg.plan_tokens:  # no weights depend on it: an --init model takes the run's
         model.config = dataclasses.replace(model.config, plan_tokens=cfg.plan_tokens)
     if cfg.uses_mar and model.mar is None:
-        sizes = {k: overrides[k] for k in ("mar_hidden", "mar_latent", "mar_heads", "mar_reading") if k in overrides}
+        sizes = {k: overrides[k] for k in ("mar_hidden", "mar_latent", "mar_heads", "mar_reading", "mar_attentive")
+                 if k in overrides}
         model.enable_mar(stochastic=cfg.recipe == "metavla-stochastic", **sizes)
     if not cfg.uses_mar and model.mar is not None:
         raise TrainError(f"--recipe sft: the --init checkpoint {cfg.init} already has MAR")
@@ -838,7 +860,7 @@ def start_run(argv) -> Run:
         model = build_model(cfg, tiny, overrides, device, tokenizer)  # same seed, so every rank starts from the same weights
         model.dataset_statistics = statistics(suites, aux)
         if not resume:  # the toy-only stages, each refused by its flag in the order they run, before any trains
-            toy_curriculum.check(cfg, target_suites(cfg, suites))
+            toy_curriculum.check(cfg, curriculum_suites(cfg, suites))
         plans = run_plans(cfg, suites, aux, model)
         if cfg.vision_from and not resume:
             load_vision_tower(model, Path(cfg.vision_from))
@@ -847,7 +869,7 @@ def start_run(argv) -> Run:
         if cfg.freeze_vision:
             model.towers.requires_grad_(False)
     else:
-        stages, vision_tower = toy_curriculum.before_training(model, cfg, target_suites(cfg, suites), show=rank == 0)
+        stages, vision_tower = toy_curriculum.before_training(model, cfg, curriculum_suites(cfg, suites), show=rank == 0)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = loop.adamw(trainable, cfg)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
@@ -910,9 +932,10 @@ def finish_run(r: Run) -> dict:
             curve_row(r, ckpt, cfg.max_steps)
         if cfg.eval_trials:
             if r.start < cfg.max_steps:  # new weights: results an earlier run left in OUT (same flags) are not theirs
-                (out / "eval_results.jsonl").unlink(missing_ok=True)
+                for old in [out / "eval_results.jsonl", *out.glob("eval_results_*.jsonl")]:  # a --world's: per fact
+                    old.unlink(missing_ok=True)
             summary.update(closed_loop(ckpt, sorted(target_suites(cfg, r.suites)), cfg.eval_trials, r.device,
-                                       out / "eval_results.jsonl"))
+                                       out / "eval_results.jsonl", world=cfg.world))
     if r.world > 1:
         torch.distributed.destroy_process_group()
     return summary
@@ -934,17 +957,28 @@ def curve_row(r: Run, ckpt: Path, step: int) -> None:
     OUT/curve/step{step}.jsonl), one row of OUT/curve.jsonl."""
     where = r.out / "curve"
     results = where / f"step{step}.jsonl"
-    results.unlink(missing_ok=True)  # a resumed run's weights at this step are new ones
-    row = closed_loop(ckpt, sorted(target_suites(r.cfg, r.suites)), r.cfg.curve_trials, r.device, results)
+    for old in [results, *where.glob(f"step{step}_*.jsonl")]:  # a resumed run's weights at this step are new ones
+        old.unlink(missing_ok=True)
+    row = closed_loop(ckpt, sorted(target_suites(r.cfg, r.suites)), r.cfg.curve_trials, r.device, results,
+                      world=r.cfg.world)
     with open(r.out / CURVE, "a") as f:
         f.write(json.dumps({"step": step, "trials": r.cfg.curve_trials, **row}) + "\n")
     print(f"step {step}: closed-loop success {row.get('success_rate', float('nan')):.1%} ({r.cfg.curve_trials} trials "
           f"per task)", file=sys.stderr)
 
 
-def closed_loop(ckpt: Path, suites: list, trials: int, device, results: Path, flags=()) -> dict:
+def closed_loop(ckpt: Path, suites: list, trials: int, device, results: Path, flags=(), world: str = "toy") -> dict:
     """After training: success rates on the target suites through evaluate.py's rollout loop (toy suites
-    only: LIBERO evaluation is its own, much longer, command). `flags`: more of evaluate.py's (--mar off)."""
+    only: LIBERO evaluation is its own, much longer, command). `flags`: more of evaluate.py's (--mar off).
+    A --world's run is evaluated under each of its evaluation facts (toy_controls.eval_facts) in turn, the
+    memory drawn under the same fact, each fact's episodes in a results file of its own beside `results`."""
+    if world != "toy":
+        rows = {fact: closed_loop(ckpt, suites, trials, device, results.with_name(f"{results.stem}_{fact}.jsonl"),
+                                  ("--world", world, "--fact", fact, *flags))
+                for fact in toy_controls.eval_facts(world)}
+        return {"success_rate": float(np.mean([r["success_rate"] for r in rows.values()])),
+                "per_suite": {toy_controls.SUITE: float(np.mean([r["success_rate"] for r in rows.values()]))},
+                "per_fact": {fact: r["success_rate"] for fact, r in rows.items()}}
     toy = [s for s in suites if s.startswith("toy_")]
     if not toy:
         return {}
