@@ -291,10 +291,12 @@ class VLAPolicy:
     """MetaVLA.predict_action, batched over a worker's environments, plus the gripper post-processing."""
 
     def __init__(self, checkpoint: str, device: str, unnorm_key: str | None = None, mar: str = "on",
-                 context: str = "trained", seed: int = DEFAULT_SEED, data: str | None = None):
+                 context: str = "trained", seed: int = DEFAULT_SEED, data: str | None = None,
+                 center_crop: bool | None = None):
         from metavla import MetaVLA
 
-        self.model = MetaVLA.from_pretrained(checkpoint, device=device).eval()
+        crop = {} if center_crop is None else {"center_crop": center_crop}  # None: the checkpoint's own setting
+        self.model = MetaVLA.from_pretrained(checkpoint, device=device, **crop).eval()
         if self.model.config.action_dim != len(DUMMY_ACTION):
             raise EvalError(f"{checkpoint}: action_dim {self.model.config.action_dim}, the target suites act in 7-D")
         if (mar == "off" or context != "trained") and self.model.mar is None:
@@ -356,7 +358,8 @@ def make_policy(spec: "RunSpec"):
     """A policy that cannot be built fails the whole run (one line), not each episode."""
     try:
         return ExpertPolicy() if spec.policy == "expert" else VLAPolicy(spec.checkpoint, spec.device, spec.unnorm_key,
-                                                                       spec.mar, spec.context, spec.seed, spec.data)
+                                                                       spec.mar, spec.context, spec.seed, spec.data,
+                                                                       spec.center_crop)
     except EvalError:
         raise
     except Exception as e:
@@ -387,12 +390,13 @@ class RunSpec:
     context: str = "trained"  # "shuffled": the memory's actions permuted across its pairs (MetaVLA.shuffle_context);
     # "redraw": a draw of the run's context bank that training never made (train.fresh_context)
     data: str | None = None  # --context redraw: the run's data directory, if it moved
+    center_crop: bool | None = None  # the 0.9-area centre crop, as resolve_center_crop chose it (None: expert)
 
     def run_fields(self, suite: str) -> dict:
         """What a result line records about the run, so that a resume cannot mix runs."""
         return {"policy": self.policy, "checkpoint": self.checkpoint, "weights": self.weights,
                 "wrong_instruction": self.wrong_instruction, "seed": self.seed, "mar": self.mar, "context": self.context,
-                "max_steps": episode_limit(suite, self.max_steps)}
+                "max_steps": episode_limit(suite, self.max_steps), "center_crop": self.center_crop}
 
 
 def weights_stamp(checkpoint: str) -> str:
@@ -767,7 +771,29 @@ def build_parser() -> argparse.ArgumentParser:
            "draw from the run's context bank, re-encoded by the checkpoint")
     a("--data", metavar="DIR", help="with --context redraw: the run's data directory, if not where its "
                                     "train_config.json says")
+    a("--center-crop", choices=("auto", "on", "off"), default="auto",
+      help="the 0.9-area centre crop before the model (on for OpenVLA's LIBERO fine-tunes: run_libero_eval.py "
+           "--center_crop True); auto: the checkpoint's own setting (ours: config.json; an OpenVLA directory: on "
+           "where it holds dataset_statistics.json); the choice is printed and recorded")
     return p
+
+
+def resolve_center_crop(flag: str, checkpoint: str) -> tuple[bool, str]:
+    """--center-crop -> (crop or not, the line that says so and why). OpenVLA decides by a flag; here `auto`
+    takes the checkpoint's own setting (metavla.checkpoint_center_crop, read without the weights), so a
+    fine-tune directory that lacks its dataset_statistics.json would act uncropped: the line makes that visible."""
+    import metavla
+
+    try:
+        own, why = metavla.checkpoint_center_crop(checkpoint)
+    except (ValueError, TypeError) as e:  # a broken config.json (CheckpointError) or one MetaVLAConfig refuses
+        raise EvalError(f"--checkpoint {checkpoint}: {one_line(e)}") from None
+    word = {True: "on", False: "off"}
+    if flag == "auto":
+        return own, f"centre crop {word[own]}: --center-crop auto, {why}"
+    chosen = flag == "on"
+    other = "" if chosen == own else f"; the checkpoint's own setting is {word[own]}: {why}"
+    return chosen, f"centre crop {flag}: --center-crop {flag}{other}"
 
 
 def default_results_path(args, suites_text: str) -> Path:
@@ -777,6 +803,7 @@ def default_results_path(args, suites_text: str) -> Path:
     tag += f"_max{args.max_steps}" if args.max_steps is not None else ""
     tag += "_mar-off" if args.mar == "off" else ""
     tag += f"_context-{args.context}" if args.context != "trained" else ""
+    tag += f"_crop-{args.center_crop}" if args.center_crop != "auto" else ""
     return Path("eval_results") / f"{tag}.jsonl"
 
 
@@ -793,6 +820,8 @@ def evaluate(argv=None) -> dict:
         raise EvalError(f"--data {args.data}: only --context redraw reads data (the memory is the checkpoint's otherwise)")
     if args.policy == "expert" and (args.mar != "on" or args.context != "trained"):
         raise EvalError("--mar and --context take apart a checkpoint's MAR; --policy expert has none")
+    if args.policy == "expert" and args.center_crop != "auto":
+        raise EvalError(f"--center-crop {args.center_crop}: --policy expert reads the simulator's state, not images")
     if args.policy == "expert":
         if any(s in LIBERO_SUITES for s in suites):
             raise EvalError("--policy expert: the scripted expert exists only in the toy world (toy_* suites)")
@@ -825,10 +854,14 @@ def evaluate(argv=None) -> dict:
     except ValueError as e:
         raise EvalError(f"--device {e}") from None
     threads = max(1, (os.cpu_count() or 1) // args.workers) if args.workers > 1 else None
+    center_crop = None
+    if checkpoint:
+        center_crop, line = resolve_center_crop(args.center_crop, checkpoint)
+        print(line, flush=True)  # before any episode: which pixels the model sees is never left unsaid
     spec = RunSpec(args.policy, checkpoint, device, args.seed, args.max_steps, args.wrong_instruction, args.unnorm_key,
                    args.envs_per_worker, args.video_dir, args.video_trials, threads,
                    weights=weights_stamp(checkpoint) if checkpoint else None, mar=args.mar, context=args.context,
-                   data=args.data)
+                   data=args.data, center_crop=center_crop)
     episodes = [(s, t, k) for s in suites for t in tasks[s] for k in range(args.trials)]
     results = Path(args.results) if args.results else default_results_path(args, args.suite)
     expected = {ep: spec.run_fields(ep[0]) for ep in episodes}

@@ -1121,7 +1121,7 @@ class MetaVLA(nn.Module):
 
         The centre crop of 0.9 area: on for OpenVLA's LIBERO fine-tunes (a dataset_statistics.json beside the
         weights; run_libero_eval.py's center_crop=True) and for our own runs trained with crops; off for the
-        base openvla-7b, whose predict_action sees the whole frame."""
+        base openvla-7b, whose predict_action sees the whole frame. checkpoint_center_crop(path) tells which."""
         path = loading.resolve_path(path)
         config_json = loading.read_json(path / "config.json")
         if "metavla" in config_json:
@@ -1327,6 +1327,26 @@ def openvla_text_config(cfg: dict, shapes: dict, where) -> dict:
     return {**LLAMA_CONFIG_DEFAULTS, **text}
 
 
+def openvla_crops(path: Path) -> tuple[bool, str]:
+    """Whether an OpenVLA directory loads with the centre crop, and why. The LIBERO fine-tunes were trained with
+    random crops, and run_libero_eval.py acts with center_crop=True; the base model was not, and its own
+    predict_action crops nothing. A fine-tune ships its statistics (finetune.py's dataset_statistics.json)."""
+    if (path / "dataset_statistics.json").exists():
+        return True, "an OpenVLA directory with dataset_statistics.json, as a LIBERO fine-tune (trained with crops)"
+    return False, "an OpenVLA directory without dataset_statistics.json, as the base openvla-7b (trained without crops)"
+
+
+def checkpoint_center_crop(path) -> tuple[bool, str]:
+    """MetaVLA.from_pretrained(path)'s centre crop without overrides, and why, read from config.json alone (no
+    weights): ours store the setting, an OpenVLA directory goes by openvla_crops."""
+    path = Path(path)
+    cfg = loading.read_json(path / "config.json")
+    if "metavla" in cfg:
+        on = MetaVLAConfig.from_dict(cfg["metavla"]).center_crop
+        return on, f"config.json says center_crop {str(on).lower()} (the checkpoint's own setting)"
+    return openvla_crops(path)
+
+
 def load_openvla(path: Path, cfg: dict, dtype, device, overrides):
     """Build MetaVLA from an OpenVLA HF checkpoint directory (config.json, shards, tokenizer.model, ...)."""
     where = path / "config.json"
@@ -1357,10 +1377,7 @@ def load_openvla(path: Path, cfg: dict, dtype, device, overrides):
         towers=towers, llm=llm, tokenizer="sentencepiece",
         base_vocab=pad,  # OpenVLA's ActionTokenizer uses tokenizer.vocab_size = 32000, where <PAD> was appended
         bos_id=text.get("bos_token_id", 1), eos_id=text.get("eos_token_id", 2), pad_id=pad,
-        n_bins=cfg.get("n_action_bins", 256),
-        # The LIBERO fine-tunes were trained with random crops, and run_libero_eval.py acts with center_crop=True;
-        # the base model was not, and its own predict_action crops nothing. A fine-tune ships its statistics.
-        center_crop=(path / "dataset_statistics.json").exists())
+        n_bins=cfg.get("n_action_bins", 256), center_crop=openvla_crops(path)[0])
     config = replace(config, **overrides)
     tokenizer = SentencePieceTokenizer(path / "tokenizer.model") if (path / "tokenizer.model").exists() else None
     if tokenizer is None:

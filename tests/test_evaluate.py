@@ -141,6 +141,77 @@ def test_vla_policy_adapter(tiny_checkpoint, monkeypatch):
 
 
 # ----------------------------------------------------------------------------------------------------
+# The centre crop: chosen by --center-crop, said at the start, recorded per episode
+
+
+def crop_dir(tmp_path, layout: str) -> Path:
+    """config.json (and dataset_statistics.json) alone, in each layout: all that the crop decision reads."""
+    d = tmp_path / layout
+    d.mkdir()
+    if layout.startswith("metavla"):
+        from metavla import MetaVLAConfig
+
+        config = {"metavla": MetaVLAConfig.tiny(center_crop=layout == "metavla-crop").to_dict()}
+    else:  # the keys load_openvla checks first; the weights are never read here
+        config = {"timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m"], "text_config": {}}
+    (d / "config.json").write_text(json.dumps(config))
+    if layout in ("metavla-crop", "metavla-nocrop", "openvla-finetune"):
+        (d / "dataset_statistics.json").write_text("{}")
+    return d
+
+
+@pytest.mark.parametrize("layout, own, why", [
+    ("metavla-crop", True, "config.json says center_crop true"),
+    ("metavla-nocrop", False, "config.json says center_crop false"),  # it has statistics too: config.json decides
+    ("openvla-finetune", True, "an OpenVLA directory with dataset_statistics.json"),
+    ("openvla-base", False, "an OpenVLA directory without dataset_statistics.json"),
+])
+def test_center_crop_auto_is_the_checkpoints_own_and_says_why(layout, own, why, tmp_path):
+    ckpt = str(crop_dir(tmp_path, layout))
+    chosen, line = evaluate.resolve_center_crop("auto", ckpt)
+    assert chosen is own and line.startswith(f"centre crop {'on' if own else 'off'}: --center-crop auto, {why}")
+    for flag in ("on", "off"):
+        chosen, line = evaluate.resolve_center_crop(flag, ckpt)
+        assert chosen is (flag == "on") and line.startswith(f"centre crop {flag}: --center-crop {flag}")
+        assert (why in line) is (chosen != own)  # the checkpoint's own setting is named where the flag overrides it
+
+
+def test_center_crop_is_said_recorded_and_resume_keeps_choices_apart(tiny_checkpoint, tmp_path, capsys, monkeypatch):
+    """The crop the model applies is the one the first stdout line names and each result line records; a resume
+    with the same choice (auto and on agree for this checkpoint) runs nothing, another choice is refused."""
+    seen, real = [], data.preprocess_images
+    monkeypatch.setattr(data, "preprocess_images", lambda *a, **k: (seen.append(k["center_crop"]), real(*a, **k))[1])
+    results = tmp_path / "r.jsonl"
+    argv = ["--checkpoint", tiny_checkpoint, "--suite", "toy_spatial", "--tasks", 0, "--trials", 2, "--max-steps", 2,
+            "--unnorm-key", "libero_spatial"]
+    rc, out, err, _ = run_cli(argv + ["--results", results], capsys)
+    assert rc == 0, err
+    assert out.splitlines()[0] == ("centre crop on: --center-crop auto, config.json says center_crop true "
+                                   "(the checkpoint's own setting)")
+    assert seen and set(seen) == {True} and [r["center_crop"] for r in read_lines(results)] == [True, True]
+    recorded, seen[:] = results.read_text(), []
+    rc, out, err, _ = run_cli(argv + ["--results", results, "--center-crop", "on"], capsys)
+    assert rc == 0 and seen == [] and results.read_text() == recorded, err
+    assert out.splitlines()[0] == "centre crop on: --center-crop on"
+    rc, out, err, _ = run_cli(argv + ["--results", results, "--center-crop", "off"], capsys)
+    assert rc == 2 and "recorded with center_crop=True, this run has center_crop=False" in err and err.count("\n") == 1
+    assert out.splitlines()[0].startswith("centre crop off: --center-crop off; the checkpoint's own setting is on: ")
+    assert seen == [] and results.read_text() == recorded
+    rc, _, err, _ = run_cli(argv + ["--results", tmp_path / "off.jsonl", "--center-crop", "off"], capsys)
+    assert rc == 0 and seen and set(seen) == {False}, err
+    assert [r["center_crop"] for r in read_lines(tmp_path / "off.jsonl")] == [False, False]
+    args = evaluate.build_parser().parse_args(["--checkpoint", "x", "--suite", "toy_spatial", "--center-crop", "off"])
+    assert evaluate.default_results_path(args, "toy_spatial").name == "x_toy_spatial_crop-off.jsonl"
+
+
+def test_center_crop_with_the_expert_is_one_line(tmp_path, capsys):
+    rc, out, err, _ = run_cli(["--policy", "expert", "--suite", "toy_spatial", "--center-crop", "on",
+                               "--results", tmp_path / "r.jsonl"], capsys)
+    assert rc == 2 and "--center-crop on: --policy expert reads the simulator's state" in err
+    assert err.count("\n") == 1 and out == "" and not (tmp_path / "r.jsonl").exists()
+
+
+# ----------------------------------------------------------------------------------------------------
 # The loop on the toy world
 
 

@@ -365,6 +365,15 @@ def test_pixels_equal_openvlas_for_both_kinds_of_checkpoint(ckpt_dir, pretrained
     assert not torch.allclose(ours, base.preprocess(images))  # the crop does change the pixels
 
 
+def test_checkpoint_center_crop_is_the_crop_each_kind_loads_with(ckpt_dir, pretrained_dir, model):
+    """evaluate.py's --center-crop auto reads metavla.checkpoint_center_crop without the weights: it names the crop
+    that from_pretrained then applies, on for the fine-tune layout and off for the base one."""
+    from metavla import checkpoint_center_crop
+
+    assert checkpoint_center_crop(ckpt_dir)[0] is model.config.center_crop is True
+    assert checkpoint_center_crop(pretrained_dir)[0] is load_ours(pretrained_dir).config.center_crop is False
+
+
 def test_greedy_actions_equal_the_reference(ckpt_dir, model, reference_actions):
     """One observation at a time (OpenVLA's only mode). Distinct action ids give distinct values here
     (q01 < q99 on masked dims; the gripper is the bin centre itself), so equal actions = equal tokens."""
