@@ -268,7 +268,8 @@ def flag_help() -> dict:
         "mar_reading": f"where MAR reads: {' or '.join(mv.MAR_READINGS)} (once: one query before the action, its W_m m "
                        "added at every position; per-position: a query at each decoded token, keys from the same "
                        "position of the context frames)",
-        "center_crop": "take the 0.9-area centre crop at evaluation (the model's setting for its checkpoint)",
+        "center_crop": "take the 0.9-area centre crop at evaluation (the model's setting for its checkpoint; "
+                       "on wherever --image-aug trains on random crops)",
     }
 
 
@@ -414,6 +415,10 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
         model = model.ordinal_action_rows().to(device)  # a decoder from scratch: the bins' order given at init
     else:
         raise TrainError("no model: pass --init DIR (e.g. the openvla-7b checkpoint) or use --tiny")
+    if cfg.image_aug and "center_crop" not in overrides and not model.config.center_crop:
+        # Trained on random 0.9-area crops, it acts on the centre one, as OpenVLA's fine-tunes do
+        # (run_libero_eval.py's center_crop=True), though the base openvla-7b it starts from loads uncropped.
+        model.config = dataclasses.replace(model.config, center_crop=True)
     if model.config.plan_tokens != cfg.plan_tokens:  # no weights depend on it: an --init model takes the run's
         model.config = dataclasses.replace(model.config, plan_tokens=cfg.plan_tokens)
     if cfg.uses_mar and model.mar is None:

@@ -629,6 +629,21 @@ def test_metavla_on_an_openvla_checkpoint_with_lora(toy, tmp_path):
     assert model.predict_action(obs["agentview_image"][::-1, ::-1], bench.get_task(0).language, "toy_object").shape == (7,)
 
 
+def test_a_model_trained_on_random_crops_acts_on_the_centre_crop(tmp_path):
+    """--init the base openvla-7b layout (no dataset_statistics.json, so it loads uncropped): with --image-aug
+    the model a run trains and saves takes the centre crop at evaluation, as OpenVLA's fine-tunes do; without
+    augmentation it keeps the base's whole frame; an explicit --no-center-crop wins."""
+    init = tmp_path / "openvla"
+    openvla_fixture.make_openvla_checkpoint(init, finetuned=False)
+
+    def crop(overrides=None, **flags):
+        cfg = train.TrainConfig(init=str(init), recipe="sft", **flags)
+        return train.build_model(cfg, False, overrides or {}, "cpu").config.center_crop
+
+    assert mv.checkpoint_center_crop(init)[0] is False
+    assert crop() is True and crop(image_aug=False) is False and crop({"center_crop": False}) is False
+
+
 def test_closed_loop_evaluation_after_training(toy, tmp_path, capsys):
     code = train.main(FAST + ["--data", str(toy), "--out", str(tmp_path), "--max-steps", "1", "--eval-trials", "1",
                               "--json"])
