@@ -201,7 +201,9 @@ class SceneDraws:
     per task once (get_libero_env: env.seed(0)) and runs trials 0..49 in order, so trial k sees the generator
     after k resets. Here the generator's state after each reset is recorded per task, and trial k starts
     from the state after k resets: free when a worker runs a task's trials in order, and a replay of the
-    missing resets (once per worker and task) when its share of the trials starts later.
+    missing resets (once per worker and task) when its share of the trials starts later. That is OpenVLA's
+    trial k because nothing between two resets draws from the generator: not set_init_state, not env.step
+    (wait or policy steps), not OpenVLA's policy (TensorFlow image ops, greedy decoding in torch).
     """
 
     def __init__(self):
