@@ -207,7 +207,9 @@ class SceneDraws:
     per task once (get_libero_env: env.seed(0)) and runs trials 0..49 in order, so trial k sees the generator
     after k resets. Here the generator's state after each reset is recorded per task, and trial k starts
     from the state after k resets: free when a worker runs a task's trials in order, and a replay of the
-    missing resets (once per worker and task) when its share of the trials starts later.
+    missing resets (once per worker and task) when its share of the trials starts later. That is OpenVLA's
+    trial k because nothing between two resets draws from the generator: not set_init_state, not env.step
+    (wait or policy steps), not OpenVLA's policy (TensorFlow image ops, greedy decoding in torch).
     """
 
     def __init__(self):
@@ -298,10 +300,11 @@ class VLAPolicy:
 
     def __init__(self, checkpoint: str, device: str, unnorm_key: str | None = None, mar: str = "on",
                  context: str = "trained", seed: int = DEFAULT_SEED, data: str | None = None,
-                 memory_world: str = "toy"):
+                 memory_world: str = "toy", center_crop: bool | None = None):
         from metavla import MetaVLA
 
-        self.model = MetaVLA.from_pretrained(checkpoint, device=device).eval()
+        crop = {} if center_crop is None else {"center_crop": center_crop}  # None: the checkpoint's own setting
+        self.model = MetaVLA.from_pretrained(checkpoint, device=device, **crop).eval()
         if self.model.config.action_dim != len(DUMMY_ACTION):
             raise EvalError(f"{checkpoint}: action_dim {self.model.config.action_dim}, the target suites act in 7-D")
         if (mar == "off" or context != "trained") and self.model.mar is None:
@@ -376,7 +379,7 @@ def make_policy(spec: "RunSpec"):
     try:
         return ExpertPolicy() if spec.policy == "expert" else VLAPolicy(spec.checkpoint, spec.device, spec.unnorm_key,
                                                                        spec.mar, spec.context, spec.seed, spec.data,
-                                                                       spec.memory_world)
+                                                                       spec.memory_world, spec.center_crop)
     except EvalError:
         raise
     except Exception as e:
@@ -409,12 +412,14 @@ class RunSpec:
     data: str | None = None  # --context redraw: the run's data directory, if it moved
     world: str = "toy"  # a toy_controls world with the environment's fact, "hidden-goal:0,2,1,0"
     memory_world: str = "toy"  # the same world with the memory's fact (--memory-fact)
+    center_crop: bool | None = None  # the 0.9-area centre crop, as resolve_center_crop chose it (None: expert)
 
     def run_fields(self, suite: str) -> dict:
         """What a result line records about the run, so that a resume cannot mix runs."""
         fields = {"policy": self.policy, "checkpoint": self.checkpoint, "weights": self.weights,
                   "wrong_instruction": self.wrong_instruction, "seed": self.seed, "mar": self.mar,
-                  "context": self.context, "max_steps": episode_limit(suite, self.max_steps)}
+                  "context": self.context, "max_steps": episode_limit(suite, self.max_steps),
+                  "center_crop": self.center_crop}
         if self.world != "toy":
             fields.update(world=self.world, memory_world=self.memory_world)
         return fields
@@ -799,7 +804,29 @@ def build_parser() -> argparse.ArgumentParser:
                                   "flip-x, flip-y, flip-xy) or each object's destination (hidden-goal: e.g. 0,2,1,0)")
     a("--memory-fact", metavar="F", help="with --world: the fact the context memory is drawn under (default --fact; "
                                          "another one: a mismatched memory)")
+    a("--center-crop", choices=("auto", "on", "off"), default="auto",
+      help="the 0.9-area centre crop before the model (on for OpenVLA's LIBERO fine-tunes: run_libero_eval.py "
+           "--center_crop True); auto: the checkpoint's own setting (ours: config.json; an OpenVLA directory: on "
+           "where it holds dataset_statistics.json); the choice is printed and recorded")
     return p
+
+
+def resolve_center_crop(flag: str, checkpoint: str) -> tuple[bool, str]:
+    """--center-crop -> (crop or not, the line that says so and why). OpenVLA decides by a flag; here `auto`
+    takes the checkpoint's own setting (metavla.checkpoint_center_crop, read without the weights), so a
+    fine-tune directory that lacks its dataset_statistics.json would act uncropped: the line makes that visible."""
+    import metavla
+
+    try:
+        own, why = metavla.checkpoint_center_crop(checkpoint)
+    except (ValueError, TypeError) as e:  # a broken config.json (CheckpointError) or one MetaVLAConfig refuses
+        raise EvalError(f"--checkpoint {checkpoint}: {one_line(e)}") from None
+    word = {True: "on", False: "off"}
+    if flag == "auto":
+        return own, f"centre crop {word[own]}: --center-crop auto, {why}"
+    chosen = flag == "on"
+    other = "" if chosen == own else f"; the checkpoint's own setting is {word[own]}: {why}"
+    return chosen, f"centre crop {flag}: --center-crop {flag}{other}"
 
 
 def default_results_path(args, suites_text: str) -> Path:
@@ -811,6 +838,7 @@ def default_results_path(args, suites_text: str) -> Path:
     tag += f"_context-{args.context}" if args.context != "trained" else ""
     tag += f"_{args.world}-{args.fact}" if args.world != "toy" else ""
     tag += f"_memory-{args.memory_fact}" if args.memory_fact not in (None, args.fact) else ""
+    tag += f"_crop-{args.center_crop}" if args.center_crop != "auto" else ""
     return Path("eval_results") / f"{tag}.jsonl"
 
 
@@ -852,6 +880,8 @@ def evaluate(argv=None) -> dict:
     if args.policy == "expert" and (args.mar != "on" or args.context != "trained"):
         raise EvalError("--mar and --context take apart a checkpoint's MAR; --policy expert has none")
     world, memory_world = check_world_flags(args, suites)
+    if args.policy == "expert" and args.center_crop != "auto":
+        raise EvalError(f"--center-crop {args.center_crop}: --policy expert reads the simulator's state, not images")
     if args.policy == "expert":
         if any(s in LIBERO_SUITES for s in suites):
             raise EvalError("--policy expert: the scripted expert exists only in the toy world (toy_* suites)")
@@ -884,10 +914,14 @@ def evaluate(argv=None) -> dict:
     except ValueError as e:
         raise EvalError(f"--device {e}") from None
     threads = max(1, (os.cpu_count() or 1) // args.workers) if args.workers > 1 else None
+    center_crop = None
+    if checkpoint:
+        center_crop, line = resolve_center_crop(args.center_crop, checkpoint)
+        print(line, flush=True)  # before any episode: which pixels the model sees is never left unsaid
     spec = RunSpec(args.policy, checkpoint, device, args.seed, args.max_steps, args.wrong_instruction, args.unnorm_key,
                    args.envs_per_worker, args.video_dir, args.video_trials, threads,
                    weights=weights_stamp(checkpoint) if checkpoint else None, mar=args.mar, context=args.context,
-                   data=args.data, world=world, memory_world=memory_world)
+                   data=args.data, world=world, memory_world=memory_world, center_crop=center_crop)
     episodes = [(s, t, k) for s in suites for t in tasks[s] for k in range(args.trials)]
     results = Path(args.results) if args.results else default_results_path(args, args.suite)
     expected = {ep: spec.run_fields(ep[0]) for ep in episodes}
