@@ -168,9 +168,10 @@ class WorldTargetBank:
         self.frames = data.TargetBank([view], batch_size, seed, rank, world_size)  # hidden-embodiment's sampler
         self.by_task = data.task_positions(view)  # {task name: positions in the view}
         self.batches = 0
+        self.fact = None  # set: every batch under this fact instead (for looking at a trained model)
 
     def next_batch(self) -> data.Batch:
-        fact = window_fact(self.world, self.seed, self.batches // self.K)
+        fact = self.fact if self.fact is not None else window_fact(self.world, self.seed, self.batches // self.K)
         self.batches += 1
         if self.world == "hidden-embodiment":
             batch = self.frames.next_batch()

@@ -155,8 +155,9 @@ class TrainConfig:
             raise ValueError(f"--context-fraction must be in (0, 1), got {self.context_fraction}")
         toy_world.aux_tasks(self.aux)  # raises on an unknown --aux setting
         toy_controls.check_world(self.world)
-        if self.world != "toy" and (self.data or self.each):
-            raise ValueError(f"--world {self.world} varies the toy world's {toy_controls.SUITE}: it takes no --data or --each")
+        if self.world != "toy" and (self.each or self.aux != "none" or self.aux_data):
+            raise ValueError(f"--world {self.world} varies the toy world's {toy_controls.SUITE} alone: it takes no "
+                             "--each, --aux or --aux-data")
         if self.aux_data and self.aux != "none":  # both name the auxiliary tasks: silently dropping one would surprise
             raise ValueError(f"--aux {self.aux} and --aux-data {self.aux_data}: give one (--aux picks toy auxiliary "
                              "tasks, --aux-data takes every dataset in a directory)")

@@ -1,0 +1,324 @@
+"""When the context matters: MAR in the toy worlds where only the context can tell the right action.
+
+    python controls.py --world hidden-embodiment      # 5 rows x seeds 7, 8, 9 into runs/controls/hidden-embodiment
+    python controls.py --world hidden-goal
+    python controls.py --world hidden-goal --seeds 7 --rows sft,metavla --max-steps 200   # reduced (train.py flags pass on)
+
+The worlds (toy_controls.py) vary toy_goal so that the frame and the instruction leave one fact open (the arm's
+remounted axes, or each object's destination) and the window's demonstrations close it. Each row is
+`train.py --tiny --world W` with one recipe, everything else the world's settings below; rows of one seed share
+stage 0 (the first row trains the tower, the others read it with --vision-from).
+
+Rows: SFT (no context: its ceiling is an average over the fact); MetaVLA reading once (the paper's design); MAR
+read at each decoded position; the stochastic path; an NP's mean in place of MAR's attention (--no-mar-attentive).
+Each checkpoint is evaluated under every evaluation fact (toy_controls.eval_facts) with a memory drawn under it,
+and every MetaVLA checkpoint three more ways: a memory drawn under another fact (toy_controls.other_fact), the
+matched memory with its actions shuffled across its pairs, and without MAR (--mar off). hidden-embodiment adds
+the held-out transform (flip-xy, never trained on) with a memory drawn under it. Also measured: in hidden-goal, the
+share of MAR's attention on the pairs of the frame's own task against an even spread; in hidden-embodiment, for the
+stochastic row, whether the prior's mean tells the transforms apart (a nearest-mean probe) and the KL's size.
+
+Resumable as table1.py: a line in results.jsonl is not run again, a cut-off run resumes from its last save, an
+evaluation a line lacks is made next time. Writes OUT/results.jsonl, OUT/controls.md and OUT/controls.png.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import evaluate
+import loading
+import table1
+import toy_controls
+import train
+
+ROWS = {  # name: (label, train.py flags beyond --tiny --world)
+    "sft": ("SFT", ["--recipe", "sft"]),
+    "metavla": ("MetaVLA, read once", ["--recipe", "metavla"]),
+    "metavla-per-position": ("MetaVLA, read at each decoded position", ["--recipe", "metavla",
+                                                                         "--mar-reading", "per-position"]),
+    "metavla-stochastic": ("MetaVLA-stochastic", ["--recipe", "metavla-stochastic"]),
+    "metavla-np": ("MetaVLA, an NP's mean in place of the attention", ["--recipe", "metavla", "--no-mar-attentive"]),
+}
+# The worlds' training settings, the same for every row: a fresh window (a new fact, a new draw of the context)
+# every K steps. Why these values: docs/table1.md, "When the context matters".
+WORLD_FLAGS = {"hidden-embodiment": ["--K", "1", "--lr", "3e-4", "--max-steps", "1500"],
+               "hidden-goal": ["--K", "1", "--lr", "3e-4", "--max-steps", "1500"]}
+TRIALS = 5  # per task and fact: 150 episodes per evaluation in hidden-embodiment, 240 in hidden-goal
+EVALUATIONS = {"mismatched": "a memory drawn under another fact", "shuffled": "the matched memory, actions shuffled",
+               "mar-off": "without MAR (--mar off)"}
+ATTENTION_FACTS = 4  # hidden-goal: memories (facts) the attention share is averaged over
+PROBE_DRAWS = 8  # hidden-embodiment, stochastic row: memories per transform for the probe
+SEEDS = "7,8,9"
+
+
+class ControlsError(ValueError):
+    """A bad flag; printed as one line."""
+
+
+def parse_args(argv=None):
+    p = evaluate.OneLineParser(prog="controls.py", description=__doc__.split("\n")[0],
+                               formatter_class=argparse.RawDescriptionHelpFormatter,
+                               epilog="Any other flag is train.py's, given to every run (e.g. --max-steps 200).")
+    p.add_argument("--world", required=True, choices=tuple(WORLD_FLAGS), help="which world's table")
+    p.add_argument("--seeds", default=SEEDS, help=f"comma-separated training seeds (default {SEEDS})")
+    p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows (default all: {', '.join(ROWS)})")
+    p.add_argument("--out", help="the table's directory (default runs/controls/WORLD)")
+    p.add_argument("--trials", type=int, default=TRIALS, help=f"trials per task and fact (default {TRIALS})")
+    p.add_argument("--facts", type=int, default=0, help="evaluate under the first N evaluation facts only (a reduced "
+                   "table; default 0: all)")
+    args, train_flags = p.parse_known_args(argv)
+    try:
+        args.seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        raise ControlsError(f"--seeds {args.seeds}: expected comma-separated integers, e.g. 7,8,9") from None
+    args.rows = args.rows.split(",")
+    unknown = [r for r in args.rows if r not in ROWS]
+    if unknown:
+        raise ControlsError(f"--rows: unknown row {unknown[0]!r}, expected some of {', '.join(ROWS)}")
+    if args.trials < 1 or args.facts < 0:
+        raise ControlsError(f"--trials {args.trials}, --facts {args.facts}: expected 1 or more, and 0 (all) or more")
+    args.out = Path(args.out or f"runs/controls/{args.world}")
+    fixed = {"--recipe", "--world", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
+             "--mar-reading", "--mar-attentive", "--no-mar-attentive", "--eval-trials"}
+    clash = [f for f in train_flags if f.split("=")[0] in fixed]
+    if clash:
+        raise ControlsError(f"{clash[0]}: the table sets it for each run; give the other train.py flags only")
+    for name in args.rows:  # train.py's own checks of every run's flags, before the first run starts
+        try:
+            train.parse_args(run_argv(args, name, args.seeds[0], args.out / "check", train_flags))
+        except SystemExit:
+            raise ControlsError(f"train.py refuses the flags {' '.join(train_flags)} (see python train.py --help)") from None
+        except train.TrainError as e:
+            raise ControlsError(f"row {name}: {e}") from None
+    return args, train_flags
+
+
+def run_argv(args, name: str, seed: int, out: Path, train_flags, vision_from: Path | None = None) -> list:
+    argv = ["--tiny", "--world", args.world, *WORLD_FLAGS[args.world], *ROWS[name][1], "--seed", str(seed),
+            "--save-every", str(table1.SAVE_EVERY), "--eval-trials", "0", *train_flags]
+    return argv + (["--vision-from", str(vision_from)] if vision_from else []) + ["--out", str(out)]
+
+
+# ----------------------------------------------------------------------------------------------------
+# Evaluations: every fact with its own memory
+
+
+def evaluate_facts(args, ckpt: Path, facts: list, how: str, where: Path) -> dict:
+    """Closed-loop success of `ckpt` under each fact: the memory drawn under it ("matched", "held-out"), under
+    another ("mismatched"), shuffled, or no MAR. -> {"success_rate": the mean over facts, "per_fact": {fact: rate}}."""
+    world = args.world
+    n_tasks = toy_controls.WorldBenchmark(world, facts[0]).n_tasks
+    per_fact = {}
+    for fact in facts:
+        flags = ["--world", world, "--fact", fact]
+        flags += {"mismatched": ["--memory-fact", toy_controls.other_fact(world, fact)],
+                  "shuffled": ["--context", "shuffled"], "mar-off": ["--mar", "off"]}.get(how, [])
+        with contextlib.redirect_stdout(sys.stderr):  # each call's success table; the markdown goes to stdout
+            result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", toy_controls.SUITE,
+                                        "--trials", str(args.trials), "--envs-per-worker", str(n_tasks * args.trials),
+                                        "--results", str(where / f"eval_{how}_{fact}.jsonl"), "--device", "cpu",
+                                        *flags])
+        per_fact[fact] = result["success_rate"]
+    return {"success_rate": float(np.mean(list(per_fact.values()))), "per_fact": per_fact}
+
+
+def add_evaluations(args, line: dict, where: Path) -> bool:
+    """The evaluations a line lacks; -> whether any was added."""
+    facts = toy_controls.eval_facts(args.world)[:args.facts or None]
+    wanted = {"matched": facts}
+    if line["recipe"] != "sft":
+        wanted |= {how: facts for how in EVALUATIONS}
+    if args.world == "hidden-embodiment":
+        wanted["held-out"] = [toy_controls.HELD_OUT]
+    evaluations = line.setdefault("evaluations", {})
+    missing = [how for how in wanted if how not in evaluations]
+    for how in missing:
+        print(f"controls: {line['row']}, seed {line['seed']}: evaluated, {how}", file=sys.stderr)
+        evaluations[how] = evaluate_facts(args, Path(line["checkpoint"]), wanted[how], how, where)
+    return bool(missing)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Looking inside: hidden-goal's attention, hidden-embodiment's latent
+
+
+def world_parts(line: dict):
+    """A finished run's config, world suites, banks, model and plans, rebuilt from its directory."""
+    run = Path(line["checkpoint"]).parent
+    cfg = train.TrainConfig(**loading.read_json(run / "train_config.json"))
+    suites, aux = train.load_suites(cfg, tiny=True)
+    targets, bank = toy_controls.make_banks(cfg.world, cfg, suites, aux, 0, 1)
+    model = train.mv.MetaVLA.from_pretrained(line["checkpoint"]).eval()
+    plans = train.run_plans(cfg, suites, aux, model)
+    return cfg, targets, bank, model, plans
+
+
+def draw_memory(model, bank, plans, world: str, fact: str, draw: int):
+    """Install a memory under `fact` (draw index `draw`) -> the drawn pairs (data.Batch, in the memory's order)."""
+    bank.fact, bank.draws = toy_controls.parse_fact(world, fact), draw
+    before = bank.state_dict()
+    train.refresh_context(model, bank, plans if model.config.mar_sets > 1 else None)
+    bank.load_state_dict(before)
+    return bank.draw()
+
+
+def attention_share(line: dict) -> dict:
+    """hidden-goal: over 256 target frames under each of ATTENTION_FACTS facts, the share of MAR's cross-attention on
+    the memory's pairs of the frame's own task (its object's current task), and the share an even spread gives."""
+    cfg, targets, bank, model, plans = world_parts(line)
+    shares, even = [], []
+    for k, fact in enumerate(toy_controls.GOAL_EVAL_FACTS[:ATTENTION_FACTS]):
+        pairs = draw_memory(model, bank, plans, cfg.world, fact, 10_000 + k)
+        targets.fact = toy_controls.parse_fact(cfg.world, fact)
+        for _ in range(table1.ATTENTION_BATCHES):
+            frames = targets.next_batch()
+            w = table1.attention_weights(model, frames, plans)  # (F, Nc)
+            same = torch.tensor([[(pd, pt) == (d, t) for pd, pt in zip(pairs.datasets, pairs.tasks)]
+                                 for d, t in zip(frames.datasets, frames.tasks)])  # (F, Nc)
+            shares.append(float((w * same).sum(1).mean()))
+            even.append(float(same.float().mean(1).mean()))
+    return {"same_task": round(statistics.mean(shares), 4), "even": round(statistics.mean(even), 4)}
+
+
+def latent_probe(line: dict) -> dict:
+    """hidden-embodiment, stochastic row: PROBE_DRAWS memories under each training transform, the prior's mean
+    mu(s̄_C) of each; a nearest-mean classifier fitted on half the draws names the transform of the other half
+    (chance: 1 / 3). With the batch KL the run logged at its end (a collapsed latent's is near 0)."""
+    cfg, _, bank, model, plans = world_parts(line)
+
+    @torch.no_grad()
+    def prior_mean(c: str, d: int) -> torch.Tensor:  # (dz,)
+        draw_memory(model, bank, plans, cfg.world, c, 20_000 + d)
+        return model.context_memory().prior_mu[0]
+
+    mus = {c: torch.stack([prior_mean(c, d) for d in range(PROBE_DRAWS)]) for c in toy_controls.TRAIN_TRANSFORMS}
+    half = PROBE_DRAWS // 2
+    centres = torch.stack([m[:half].mean(0) for m in mus.values()])  # (3, dz)
+    right = [int(torch.cdist(m[half:], centres).argmin(1).eq(i).sum()) for i, m in enumerate(mus.values())]
+    spread = float(torch.cat([m - m.mean(0) for m in mus.values()]).norm(dim=1).mean())
+    between = float(torch.pdist(centres).mean())
+    metrics = loading.read_jsonl(Path(line["checkpoint"]).parent / "metrics.jsonl")
+    kl = [r["kl"] for r in metrics[-10:] if "kl" in r]
+    return {"probe_accuracy": sum(right) / (len(mus) * (PROBE_DRAWS - half)), "centre_distance": round(between, 5),
+            "within_spread": round(spread, 5), "kl_last": float(np.mean(kl)) if kl else None}
+
+
+# ----------------------------------------------------------------------------------------------------
+# The table
+
+
+def run_table(args, train_flags) -> list:
+    out = args.out
+    results_path = out / "results.jsonl"
+    done = table1.read_results(results_path)
+    out.mkdir(parents=True, exist_ok=True)
+    for seed in args.seeds:
+        tower = None
+        for name in args.rows:
+            where = out / f"seed{seed}" / name
+            trained_tower = where / train.VISION_TOWER
+            if (name, seed) not in done:
+                print(f"controls: {args.world}, {name}, seed {seed}", file=sys.stderr)
+                t0 = time.time()
+                summary = table1.train_run(run_argv(args, name, seed, where, train_flags, tower), where)
+                done[(name, seed)] = {"row": name, "recipe": summary["recipe"], "seed": seed, "world": args.world,
+                                      "steps": summary["steps"], "train_seconds": summary["seconds"],
+                                      "checkpoint": summary["checkpoint"], "vision_from": summary.get("vision_from"),
+                                      "wall_seconds": round(time.time() - t0, 1)}
+                table1.write_results(results_path, done)
+            tower = tower or (trained_tower if trained_tower.exists() else None)
+            line = done[(name, seed)]
+            if add_evaluations(args, line, where):
+                table1.write_results(results_path, done)
+            if args.world == "hidden-goal" and line["recipe"] != "sft" and name != "metavla-np" and "attention" not in line:
+                line["attention"] = attention_share(line)
+                table1.write_results(results_path, done)
+            if args.world == "hidden-embodiment" and name == "metavla-stochastic" and "probe" not in line:
+                line["probe"] = latent_probe(line)
+                table1.write_results(results_path, done)
+    return [done[(n, s)] for n in args.rows for s in args.seeds]
+
+
+COLUMNS = ("matched", "mismatched", "shuffled", "mar-off", "held-out")
+
+
+def cell(values: list) -> str:
+    v = [100 * x for x in values]
+    return "" if not v else f"{statistics.mean(v):.1f}" + (f" ({min(v):.0f}-{max(v):.0f})" if len(v) > 1 else "")
+
+
+def markdown(args, lines: list) -> str:
+    columns = [c for c in COLUMNS if any(c in line["evaluations"] for line in lines)]
+    text = ["| row | " + " | ".join(columns) + " |", "|" + " --- |" * (len(columns) + 1)]
+    for name in dict.fromkeys(line["row"] for line in lines):
+        mine = [line for line in lines if line["row"] == name]
+        cells = [cell([m["evaluations"][c]["success_rate"] for m in mine if c in m["evaluations"]]) for c in columns]
+        text.append(f"| {ROWS[name][0]} | " + " | ".join(cells) + " |")
+    seeds = sorted({line["seed"] for line in lines})
+    hours = sum(line["wall_seconds"] for line in lines) / 3600
+    text += ["", f"Closed-loop success in %, mean over seeds {', '.join(map(str, seeds))} (min-max); {args.trials} trials "
+                 f"per task and fact; {lines[0]['steps']} steps per run; {hours:.1f} h of training."]
+    inside = [line for line in lines if "attention" in line or "probe" in line]
+    if inside:
+        text += ["", "| row | seed | measured |", "| --- | --- | --- |"]
+        for line in inside:
+            what = line.get("attention") or line.get("probe")
+            text.append(f"| {ROWS[line['row']][0]} | {line['seed']} | "
+                        + ", ".join(f"{k} {v}" for k, v in what.items()) + " |")
+    return "\n".join(text) + "\n"
+
+
+def chart(args, lines: list, png: Path) -> None:
+    """A bar per row and evaluation (mean over seeds), each seed a dot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(line["row"] for line in lines))
+    columns = [c for c in COLUMNS if any(c in line["evaluations"] for line in lines)]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    width = 0.8 / len(columns)
+    for j, c in enumerate(columns):
+        for i, name in enumerate(names):
+            v = [100 * m["evaluations"][c]["success_rate"] for m in lines if m["row"] == name and c in m["evaluations"]]
+            if v:
+                x = i + (j - (len(columns) - 1) / 2) * width
+                ax.bar(x, statistics.mean(v), width, color=f"C{j}", label=c if i == 0 or c not in
+                       ax.get_legend_handles_labels()[1] else None)
+                ax.scatter([x] * len(v), v, s=8, color="black", zorder=3)
+    ax.set_xticks(range(len(names)), [ROWS[n][0].replace(", ", ",\n") for n in names], fontsize=8)
+    ax.set_ylabel("closed-loop success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"{args.world}: success by the memory the policy acts with", fontsize=10)
+    ax.legend(fontsize=8, ncol=len(columns))
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    try:
+        args, train_flags = parse_args(argv)
+        lines = run_table(args, train_flags)
+    except (ControlsError, table1.TableError) as e:
+        sys.stderr.write(f"controls.py: error: {e}\n")
+        return 2
+    text = markdown(args, lines)
+    (args.out / "controls.md").write_text(text)
+    chart(args, lines, args.out / "controls.png")
+    print(text)
+    print("\n".join(str(args.out / f) for f in ("results.jsonl", "controls.md", "controls.png")), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,166 @@
+"""toy_controls.py and controls.py: the worlds where only the context tells the right action, their banks and
+environments, and a reduced table of each world end to end."""
+import json
+
+import numpy as np
+import pytest
+
+import data
+import evaluate
+import toy_controls
+import toy_world
+import train
+
+FAST = ["--batch-size", "4", "--b-C", "4", "--log-every", "1", "--context-fraction", "0.5", "--vision-steps", "2",
+        "--vision-batch-size", "4"]
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    root = tmp_path_factory.mktemp("toy")
+    data.make_toy_demos(root, n_per_task=2, progress=False)
+    return root
+
+
+def world_run(world, toy, K=3, recipe="metavla"):
+    cfg = train.TrainConfig(recipe=recipe, world=world, data=str(toy), K=K, b_C=8, batch_size=16,
+                            context_fraction=0.5, seed=3)
+    suites, aux = train.load_suites(cfg, tiny=False)
+    return cfg, suites, *train.make_banks(cfg, suites, aux, 0, 1)
+
+
+def test_facts_parse_name_and_mismatch():
+    assert toy_controls.parse_fact("hidden-goal", "1,2,3,0") == (1, 2, 3, 0)
+    assert toy_controls.fact_name("hidden-goal", (1, 2, 3, 0)) == "1,2,3,0"
+    for world in ("hidden-embodiment", "hidden-goal"):
+        for fact in toy_controls.eval_facts(world):
+            other = toy_controls.other_fact(world, fact)
+            assert other != fact and toy_controls.parse_fact(world, other) is not None
+    assert toy_controls.other_fact("hidden-embodiment", "flip-xy") in toy_controls.TRAIN_TRANSFORMS
+    # every object meets each of its destinations equally often over the evaluation facts
+    for k, o in enumerate(toy_controls.GOAL_OBJECTS):
+        picks = [toy_controls.parse_fact("hidden-goal", f)[k] for f in toy_controls.GOAL_EVAL_FACTS]
+        assert sorted(set(picks)) == list(range(len(toy_controls.GOAL_CHOICES[o])))
+        assert len({picks.count(g) for g in set(picks)}) == 1
+    for bad, world in (("flip-z", "hidden-embodiment"), ("0,9,0,0", "hidden-goal"), ("0,1", "hidden-goal")):
+        with pytest.raises(toy_controls.ControlError, match="--fact"):
+            toy_controls.parse_fact(world, bad)
+
+
+def test_windows_draw_training_transforms_only_and_the_flips_are_involutions():
+    drawn = {toy_controls.window_fact("hidden-embodiment", 7, w) for w in range(200)}
+    assert drawn == set(toy_controls.TRAIN_TRANSFORMS) and toy_controls.HELD_OUT not in drawn
+    a = np.random.default_rng(0).uniform(-1, 1, (5, 7))
+    for name in toy_controls.TRANSFORMS:
+        np.testing.assert_array_equal(toy_controls.transform(toy_controls.transform(a, name), name), a)
+        np.testing.assert_array_equal(toy_controls.transform(a, name)[:, 2:], a[:, 2:])  # dz .. gripper untouched
+    np.testing.assert_array_equal(toy_controls.transform(a, "flip-x")[:, :2], a[:, :2] * [-1, 1])
+
+
+def test_hidden_embodiment_banks_flip_targets_and_context_alike_per_window(toy):
+    cfg, suites, targets, bank = world_run("hidden-embodiment", toy)
+    for ds in suites.values():  # q01 = -q99 on dx, dy: normalising commutes with a flip
+        q01, q99 = (np.array(ds.statistics()["action"][k][:2]) for k in ("q01", "q99"))
+        np.testing.assert_allclose(q01, -q99, atol=1e-6)
+    plain = data.TargetBank([data.split_demos(suites["toy_goal"], 0.5, cfg.seed)[0]], 16, cfg.seed)
+    for step in range(9):  # three windows of K = 3
+        if bank.due(step):
+            pairs, window = bank.draw(), step // cfg.K
+        fact = toy_controls.window_fact("hidden-embodiment", cfg.seed, window)
+        batch, reference = targets.next_batch(), plain.next_batch()
+        np.testing.assert_allclose(batch.actions, toy_controls.transform(reference.actions, fact), atol=1e-6)
+    reference_pairs = data.ContextBank(bank.datasets, bank.b_C, bank.K, bank.seed)
+    reference_pairs.draws = bank.draws - 1
+    np.testing.assert_allclose(pairs.actions, toy_controls.transform(reference_pairs.draw().actions, fact), atol=1e-6)
+
+
+def test_hidden_goal_banks_take_each_objects_current_task(toy):
+    cfg, suites, targets, bank = world_run("hidden-goal", toy)
+    names = [t.name for t in toy_world.SUITES["toy_goal"]]
+    for window in range(3):
+        fact = toy_controls.window_fact("hidden-goal", cfg.seed, window)
+        current = {names[toy_controls.goal_task(fact, k)] for k in range(len(toy_controls.GOAL_OBJECTS))}
+        pairs = bank.draw()
+        goal_pairs = [t for d, t in zip(pairs.datasets, pairs.tasks) if d == "toy_goal"]
+        assert sorted(goal_pairs) == sorted([t for t in current for _ in range(8 // 4)])  # b_C 8, evenly per object
+        assert {d for d in pairs.datasets} == set(toy_world.TOY_SUITES)  # the other suites' pairs as in the tiny run
+        for _ in range(cfg.K):
+            batch = targets.next_batch()
+            assert set(batch.tasks) <= current
+            assert all(i.endswith("where the demonstrations put it") for i in batch.instructions)
+    assert all("where the demonstrations" in i for i in pairs.instructions[:8])
+    with pytest.raises(data.DataError, match="--b-C 6.*multiple of 4"):
+        toy_controls.WorldContextBank("hidden-goal", bank.datasets, 6, 3, 0)
+
+
+@pytest.mark.parametrize("world, fact", [("hidden-embodiment", "flip-x"), ("hidden-embodiment", "flip-xy"),
+                                         ("hidden-goal", "1,2,3,0")])
+def test_the_expert_told_the_fact_solves_the_world(world, fact, tmp_path):
+    summary = evaluate.evaluate(["--policy", "expert", "--suite", "toy_goal", "--world", world, "--fact", fact,
+                                 "--trials", "2", "--results", str(tmp_path / "r.jsonl")])
+    assert summary["success_rate"] == 1.0
+    if world == "hidden-goal":
+        record = json.loads((tmp_path / "r.jsonl").read_text().splitlines()[0])
+        assert record["world"] == f"{world}:{fact}" and "where the demonstrations" in record["instruction"]
+
+
+def test_a_transformed_environment_moves_the_arm_the_other_way():
+    env = toy_controls.WorldBenchmark("hidden-embodiment", "flip-x").make_env(0)
+    plain = toy_world.toy_benchmark("toy_goal").make_env(0)
+    state = toy_world.toy_benchmark("toy_goal").get_task_init_states(0)[0]
+    env.set_init_state(state)
+    plain.set_init_state(state)
+    action = np.array([1.0, 1.0, 0, 0, 0, 0, -1.0])
+    env.step(action)
+    plain.step(action)
+    start = toy_world.ToyWorld(env.task)
+    start.set_state(state)
+    np.testing.assert_allclose(env.world.arm[0] - start.arm[0], (plain.world.arm[0] - start.arm[0]) * [-1, 1])
+
+
+@pytest.mark.parametrize("argv, pattern", [
+    (["--world", "hidden-goal", "--suite", "toy_goal"], "--world hidden-goal: give --fact"),
+    (["--world", "hidden-goal", "--suite", "toy_object", "--fact", "0,0,0,0"], "give --suite toy_goal"),
+    (["--suite", "toy_goal", "--fact", "flip-x"], "--fact and --memory-fact name a fact of a --world"),
+    (["--world", "hidden-embodiment", "--suite", "toy_goal", "--fact", "flip-z"], "--fact 'flip-z'"),
+    (["--world", "elsewhere", "--suite", "toy_goal", "--fact", "x"], "--world 'elsewhere'"),
+])
+def test_evaluate_refuses_bad_world_flags(argv, pattern):
+    with pytest.raises(evaluate.EvalError, match=pattern):
+        evaluate.evaluate(["--policy", "expert", *argv])
+
+
+def test_train_refuses_a_world_with_each_or_aux():
+    with pytest.raises(train.TrainError, match="--world hidden-goal varies the toy world's toy_goal alone"):
+        train.parse_args(["--tiny", "--world", "hidden-goal", "--each", "toy_goal"])
+    with pytest.raises(train.TrainError, match="--world"):
+        train.parse_args(["--tiny", "--world", "nowhere"])
+
+
+@pytest.mark.parametrize("world", ["hidden-embodiment", "hidden-goal"])
+def test_a_reduced_table_of_each_world_runs_end_to_end(world, toy, tmp_path, capsys):
+    import controls
+
+    out = tmp_path / world
+    argv = ["--world", world, "--seeds", "7", "--rows", "sft,metavla-stochastic", "--out", str(out), "--trials", "1",
+            "--facts", "2", "--data", str(toy), "--max-steps", "2", "--K", "1", *FAST]
+    assert controls.main(argv) == 0
+    lines = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert [(r["row"], r["seed"], r["steps"]) for r in lines] == [("sft", 7, 2), ("metavla-stochastic", 7, 2)]
+    sft, meta = lines
+    held = {"held-out"} if world == "hidden-embodiment" else set()
+    assert set(sft["evaluations"]) == {"matched"} | held
+    assert set(meta["evaluations"]) == {"matched", "mismatched", "shuffled", "mar-off"} | held
+    facts = toy_controls.eval_facts(world)[:2]
+    for line in lines:
+        assert list(line["evaluations"]["matched"]["per_fact"]) == facts
+        assert all(0 <= r["success_rate"] <= 1 for r in line["evaluations"].values())
+    if world == "hidden-goal":
+        assert 0 <= meta["attention"]["same_task"] <= 1 and meta["attention"]["even"] == pytest.approx(1 / 16)
+    else:
+        assert 0 <= meta["probe"]["probe_accuracy"] <= 1 and meta["probe"]["kl_last"] >= 0
+    table = (out / "controls.md").read_text()
+    assert "| SFT |" in table and "| MetaVLA-stochastic |" in table and (out / "controls.png").stat().st_size > 0
+    capsys.readouterr()
+    assert controls.main(argv) == 0  # resumed: nothing to train or evaluate again
+    assert "controls:" not in capsys.readouterr().err
