@@ -763,7 +763,8 @@ class LeRobotDataset(EpisodeDataset):
 # ----------------------------------------------------------------------------------------------------
 # 5. Banks (paper sec. 3.2.2): target/context split, TargetBank, ContextBank
 
-Y_WIDTH = 14  # context actions are padded to the widest action (bimanual) with a mask (DESIGN "MAR")
+# Context actions are padded to the widest action (bimanual) with a mask (docs/design.md, "The context memory")
+Y_WIDTH = 14
 
 
 class DatasetView:

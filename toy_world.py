@@ -619,8 +619,8 @@ class Renderer:
             np.copyto(img[r1:r2, c1:c2], rgb[r1 - r0:r2 - r0, c1 - c0:c2 - c0], where=m[..., None])
 
 
-# What the tiny tower is pre-trained to see (train.py, "Stage 0"): for each patch of the model's input, which
-# things have their centre in it, and where they are in *table* units. An absolute position makes a patch
+# What the tiny tower is pre-trained to see (toy_curriculum.py, "Stage 0"): for each patch of the model's input,
+# which things have their centre in it, and where they are in *table* units. An absolute position makes a patch
 # feature say "the red box is at (0.31, 0.62)", which one attention head of the decoder can copy as it is.
 LOOKS = tuple(GAP)  # the gripper's three looks as class indices: open 0, holding 1, closed 2
 

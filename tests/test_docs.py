@@ -1,6 +1,9 @@
-"""The README and docs/ point at the code as `file.py:name`; every such reference names a definition."""
+"""The README and docs/ point at the code as `file.py:name`; every such reference names a definition. The code
+and the docs cite sections as `(docs/design.md, "The KL weight")`, `(toy_curriculum.py, "Plans")` or, inside one
+file, `(section "Plans")`; every such citation names a heading that is there."""
 import argparse
 import ast
+import bisect
 import importlib
 import re
 from pathlib import Path
@@ -9,6 +12,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CODE_REF = re.compile(r"\b([a-z_]+\.py):([A-Za-z_](?:[\w.]*\w)?)")  # metavla.py:MetaVLA.forward; not file.py::test
+# A section cited by its heading: (docs/design.md, "X"), docs/design.md ("X"), docs/design.md "X";
+# (toy_curriculum.py, "X") for a section of code; (section "X") for one of the citing file itself
+DOC_SECTION = re.compile(r"\b(docs/[\w-]+\.md)\)?,?\s*\(?\"([^\"]+)\"")
+CODE_SECTION = re.compile(r"\b([a-z_0-9]+\.py),\s*\"([^\"]+)\"")
+OWN_SECTION = re.compile(r"\bsection \"([^\"]+)\"")
+RULE = re.compile(r"#\s*-{20,}\s*$")  # the line above a section header of code
 
 
 def definitions(file: Path) -> set:
@@ -59,6 +68,92 @@ def test_the_resolver_catches_a_stale_name(tmp_path):
     code.write_text("X = 1\nclass A:\n    y: int = 0\n    def f(self):\n        pass\ndef g():\n    pass\n")
     assert definitions(code) == {"X", "A", "A.y", "A.f", "g"}
     assert CODE_REF.findall("see `m.py:A.f`, `m.py:g` and tests/t.py::test_x.") == [("m.py", "A.f"), ("m.py", "g")]
+
+
+def headings(file: Path) -> list:
+    """A file's section titles without their numbering: Markdown headings ("## 1. Seeing: ..." -> "Seeing: ..."),
+    or, in Python, the comment line under each `# -----` rule ("# 5. Banks (paper ...)" -> "Banks (paper ...)")."""
+    lines = file.read_text().splitlines()
+    if file.suffix == ".md":
+        titles = [line.lstrip("#").strip() for line in lines if line.startswith("#")]
+    else:
+        titles = [after.strip().lstrip("#").strip() for line, after in zip(lines, lines[1:])
+                  if RULE.match(line.strip())]
+    return [re.sub(r"^\d+\.\s+", "", t) for t in titles]
+
+
+def names_section(title: str, name: str) -> bool:
+    """A citation names a heading by the heading itself or by the words before its colon or bracket:
+    "Seeing" names "Seeing: stage 0 and a frozen tower", "Plans" names "Plans (toy world): ..."."""
+    return title == name or title.startswith((name + ":", name + " ("))
+
+
+def joined(file: Path) -> tuple:
+    """The file's text with its lines joined by spaces (a Python comment's `#` dropped), so that a citation that
+    wraps is read whole; and the offset at which each line starts, for the line numbers of what is found."""
+    parts, starts, at = [], [], 0
+    for line in file.read_text().splitlines():
+        text = re.sub(r"^\s*#\s?", "", line) if file.suffix == ".py" else line
+        starts.append(at)
+        parts.append(text)
+        at += len(text) + 1
+    return " ".join(parts), starts
+
+
+def section_citations(root: Path, files: list):
+    """(where, cited file, section) for every section citation in `files`."""
+    for file in files:
+        text, starts = joined(file)
+
+        def where(m):
+            return f"{file.relative_to(root)}:{bisect.bisect_right(starts, m.start())}"
+
+        for m in DOC_SECTION.finditer(text):
+            yield where(m), m.group(1), m.group(2)
+        for m in CODE_SECTION.finditer(text):
+            yield where(m), m.group(1), m.group(2)
+        for m in OWN_SECTION.finditer(text):
+            yield where(m), str(file.relative_to(root)), m.group(1)
+
+
+def broken_section_citations(root: Path, files: list) -> tuple:
+    """-> (citations found, the ones that name no heading of their file, each as one line)."""
+    found, broken, titles = list(section_citations(root, files)), [], {}
+    for where, cited, name in found:
+        name = " ".join(name.split())  # a citation wrapped across lines
+        path = root / cited
+        if not path.is_file():
+            broken.append(f"{where}: cites {cited}, which does not exist")
+            continue
+        titles.setdefault(cited, headings(path))
+        if not any(names_section(t, name) for t in titles[cited]):
+            broken.append(f"{where}: {cited} has no section {name!r}")
+    return found, broken
+
+
+def cited_files(root: Path) -> list:
+    return [root / "README.md", *sorted((root / "docs").glob("*.md")), *sorted(root.glob("*.py")),
+            *sorted(p for p in (root / "tests").glob("*.py") if p.name != Path(__file__).name)]
+
+
+def test_every_section_citation_names_a_heading():
+    found, broken = broken_section_citations(ROOT, cited_files(ROOT))
+    assert len(found) > 20  # the code's comments cite docs/design.md and docs/tiny_run.md throughout
+    assert not broken, "\n".join(broken)
+
+
+def test_a_dangling_section_citation_fails(tmp_path):
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "d.md").write_text("# D\n\n## The KL weight\n\n## 1. Seeing: stage 0\n")
+    (tmp_path / "c.py").write_text("# ----------------------------------------\n# Plans (toy world): what is named\n")
+    code = tmp_path / "m.py"
+    code.write_text('"""As docs/d.md ("The KL weight") and (docs/d.md, "Seeing") say; see (c.py, "Plans")."""\n'
+                    '# wrapped: (docs/d.md,\n#   "The KL weight")\n'
+                    'X = 1  # (docs/d.md, "The KL") (c.py, "Stage 0") (docs/e.md, "A") (section "Plans")\n')
+    found, broken = broken_section_citations(tmp_path, [code])
+    assert len(found) == 8
+    assert broken == ["m.py:4: docs/d.md has no section 'The KL'", "m.py:4: cites docs/e.md, which does not exist",
+                      "m.py:4: c.py has no section 'Stage 0'", "m.py:4: m.py has no section 'Plans'"]
 
 
 class _Parsed(Exception):
