@@ -130,10 +130,10 @@ class MetaVLAConfig:
     mar_heads: int = 8
     mar_y_width: int = 14  # context actions padded to the widest action in the bank (bimanual: 14)
     # Where MAR reads (MAR_READINGS; docs/design.md, "MAR's reading"): "once", one query per sample, the hidden
-    # state before the first action token, whose W_m m is added at every position; "per-position", a query at
-    # every decoded position (plan and action tokens), reading the context frames' hidden states at that position.
-    # "once" is the default: at toy scale the two measured within the seeds' spread of each other
-    # (docs/table1.md), and once costs one MAR query per action rather than one per decoded token.
+    # state before the first decoded token (plan or action), whose W_m m is added at every position;
+    # "per-position", a query at every decoded position (plan and action tokens), reading the context frames'
+    # hidden states at that position. "once" is the default: it costs one MAR query per action rather than one
+    # per decoded token, and table 1 found the other reading no better (docs/table1.md).
     mar_reading: str = "once"
     # LoRA adapters on the backbone's linear layers (0 = none); stored so a LoRA checkpoint reloads as is.
     lora_rank: int = 0
@@ -186,13 +186,15 @@ class MetaVLAConfig:
 
     @classmethod
     def tiny(cls, text_vocab: int | None = None, **overrides) -> MetaVLAConfig:
-        """A CPU-sized model for the toy world: 64 px images, 16 patches, width 128 (~1.2M parameters).
+        """A CPU-sized model for the toy world: 64 px images, 16 patches, width 128. Parameters: 1.24M as
+        tiny() builds it (byte tokenizer, no MAR), 1.35M with MAR; the tiny run's model (its SentencePiece
+        vocabulary, deterministic MAR) has 1.39M, 0.50M of them in the vision tower that stage 0 trains.
 
         Text: byte-level by default (no tokenizer file; the unit tests' models). `text_vocab` = the size of a
-        small SentencePiece model instead (the tiny run's, trained on its instructions by `train.py`): a toy
-        prompt is 11 pieces rather than about 90 bytes, and a training step costs less in proportion
-        (docs/tiny_run.md). The 256 action ids follow the text ids, as the byte tokenizer's do, so no text piece
-        is overwritten; one more id pads.
+        small SentencePiece model instead (the tiny run's, trained on its instructions by
+        toy_curriculum.text_tokenizer): a toy prompt is 11 pieces rather than about 90 bytes, and a shorter
+        sequence is a cheaper training step (docs/tiny_run.md). The 256 action ids follow the text ids, as the
+        byte tokenizer's do, so no text piece is overwritten; one more id pads.
         """
         # 64 px toy images in 16 px patches: 16 patches keep a training step near 0.2 s on one CPU core.
         tower = ViTConfig(image_size=64, patch_size=16, dim=128, depth=2, heads=4, mlp_dim=512,
@@ -697,12 +699,12 @@ def merge_lora(module: nn.Module) -> nn.Module:
 class VLAOutput:
     logits: torch.Tensor  # (B, 1 + P + T - 1, V) over [BOS, patches, rest of the prompt (+ actions)]
     loss: torch.Tensor | None = None  # ce (+ plan_ce with plan tokens) (+ kl with the stochastic path)
-    ce: torch.Tensor | None = None  # "imitation loss": mean CE over action tokens + EOS
+    ce: torch.Tensor | None = None  # "imitation loss": mean CE over action tokens + EOS (the plan's apart)
     plan_ce: torch.Tensor | None = None  # mean CE over the plan tokens (config.plan_tokens), part of `loss`
     kl: torch.Tensor | None = None  # KL(q(z|s̄_T) || q(z|s̄_C)) of the batch, summed over dz (stochastic path)
     action_accuracy: torch.Tensor | None = None
     l1_loss: torch.Tensor | None = None  # L1 of decoded bin centres, normalised [-1, 1] space
-    x_T: torch.Tensor | None = None  # (B, C) hidden state at the position predicting the first action token
+    x_T: torch.Tensor | None = None  # (B, C) hidden state at the position predicting the first label (plan or action)
 
 
 # MetaVLA.ordinal_action_rows: 4 frequencies, rows of norm 1 (the default Linear rows here: about 0.6).
@@ -918,8 +920,9 @@ class MetaVLA(nn.Module):
     @torch.no_grad()
     def query_features(self, images, instructions) -> torch.Tensor:
         """x (B, C): the backbone's final hidden state at the last prompt token, i.e. the position that
-        predicts the first action token. Causal attention makes it independent of the action that
-        follows, so one definition serves the target query x_T and the context features x_C."""
+        predicts the first decoded token (the first plan token with config.plan_tokens, else the first action
+        token). Causal attention makes it independent of the plan and action that follow, so one definition
+        serves the target query x_T and the context features x_C."""
         input_ids, attention_mask, _ = self.tokenize(instructions)
         mask = self.expand_mask(attention_mask, 1)
         h = self.llm.hidden(self.embed(self.preprocess(images), input_ids), mask)
@@ -965,8 +968,9 @@ class MetaVLA(nn.Module):
         mask = self.expand_mask(attention_mask, 1)
         h = self.llm.hidden(self.embed(pixel_values, input_ids), mask)  # (B, 1 + P + T - 1, C)
         full_labels = None if labels is None else self.expand_mask(labels, IGNORE_INDEX)
-        # x_T: the hidden state at the position that predicts the first action token (docs/design.md, "The context memory"):
-        # one before the first label, or the last real token when there are no labels (inference).
+        # x_T: the hidden state at the position that predicts the first label, the first plan token or, without a
+        # plan, the first action token (docs/design.md, "The context memory"): one before the first label, or the
+        # last real token when there are no labels (inference).
         if full_labels is not None:
             query = first_label(full_labels) - 1
         else:

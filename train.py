@@ -5,14 +5,16 @@
     torchrun --nproc_per_node=8 train.py --init DIR --data DIR --lora-rank 32 ...   # the paper's run
 
 One step (docs/design.md, "One training step"):
-  1. every K steps the ContextBank draws b_C demonstrations from *each* context task; the current backbone
+  1. every K steps the ContextBank draws b_C frames from *each* context task; the current backbone
      (no gradient) turns them into context pairs (x_C, y_C) and MAR's memory is rebuilt from them;
   2. the TargetBank yields a batch from all target suites at once (one model for every suite);
-  3. images through the shared pipeline (train-time augmentation), prompts and actions into tokens;
-  4. MetaVLA.forward: loss = CE over action tokens + EOS (+ KL / the batch's labelled tokens with the stochastic path; + the
-     plan's CE with --plan-tokens);
-  5. AdamW at a constant learning rate, no clipping (OpenVLA's finetune.py); `--cooldown c` takes the lr
-     linearly to 0 over the last c of the steps, of stages 0 and 1 as of the VLA loop (the tiny run's 0.25).
+  3. images through the shared pipeline (train-time augmentation; the tiny run, without it, takes the centre
+     crop), prompts, plans (--plan-tokens) and actions into tokens;
+  4. MetaVLA.forward: loss = CE over action tokens + EOS (+ the plan's CE, a mean of its own, with --plan-tokens;
+     + KL / the batch's labelled tokens with the stochastic path);
+  5. AdamW, no clipping (OpenVLA's finetune.py), at OpenVLA's constant learning rate; `--cooldown c` takes the
+     lr linearly to 0 over the last c of the steps, of stages 0 and 1 as of the VLA loop (the tiny run: lr 1e-3,
+     c = 0.25).
 The loop is loop.run, the skeleton that the toy curriculum's stages 0 and 1 share.
 
 Recipes: `sft` (no MAR; auxiliary tasks, when named, become extra *targets*), `metavla` (deterministic MAR,
