@@ -487,8 +487,8 @@ def main(argv=None):
     if args.steps < 1 or args.lr <= 0:
         parser.error(f"--steps must be >= 1 and --lr > 0, got {args.steps} and {args.lr}")
     t0 = time.time()
-    # One thread: these small matmuls gain little from a second one (about 36 vs 42 ms per ANP step on
-    # 2 cores), and OpenMP threads that spin on a shared machine slowed a run tenfold.
+    # One thread: these matmuls are small, and on a busy machine two threads that wait for each other make a
+    # step many times slower (docs/benchmarks.md).
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)  # weight init
     models = {"NP": NP(), "ANP": ANP()}

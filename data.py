@@ -473,7 +473,8 @@ class EpisodeDataset:
 
 
 # Open handles, per process (a forked DataLoader worker opens its own): (pid, path) -> h5py.File and
-# (pid, path, key) -> h5py.Dataset. Looking a dataset up by path costs about ten times reading one frame.
+# (pid, path, key) -> h5py.Dataset. Looking a dataset up by path costs more than reading a frame of it
+# (docs/benchmarks.md).
 _H5_FILES: dict = {}
 _H5_DATASETS: dict = {}
 

@@ -65,8 +65,8 @@ NUM_STEPS_WAIT = 10  # "do nothing for the first few timesteps": objects drop on
 DUMMY_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # get_libero_dummy_action: no motion, gripper open
 LIBERO_RENDER_SIZE = 256  # get_libero_env(resolution=256), camera_heights = camera_widths
 LIBERO_ENV_SEED = 0  # get_libero_env: env.seed(0), "seed seems to affect object positions even with fixed init state"
-# Departure: OpenVLA also renders robot0_eye_in_hand and never reads it. Rendering agentview alone gives
-# bit-identical agentview pixels and physics (checked) at about half the cost per step (0.15 s vs 0.27 s).
+# Departure: OpenVLA also renders robot0_eye_in_hand and never reads it. Rendering agentview alone gives the
+# same agentview pixels and physics at a lower cost per step (docs/benchmarks.md).
 LIBERO_CAMERAS = ("agentview",)
 DEFAULT_SEED = 7  # GenerateConfig.seed, set in random / numpy / torch (set_seed_everywhere)
 DEFAULT_TRIALS = 50  # GenerateConfig.num_trials_per_task; trial k starts from the suite's k-th initial state

@@ -216,7 +216,8 @@ def map_key(rules, key: str):
 @contextlib.contextmanager
 def skip_init():
     """Construction without random initialisation: every tensor is about to be overwritten, and on the
-    meta device torch.nn.init's decompositions would import torch._dynamo (about 180 MB, 1.7 s)."""
+    meta device torch.nn.init's decompositions would import torch._dynamo, which costs memory and seconds
+    (docs/benchmarks.md)."""
     names = [n for n in dir(nn.init) if n.endswith("_") and not n.startswith("_")]
     saved = {n: getattr(nn.init, n) for n in names}
     for n in names:

@@ -14,8 +14,9 @@ import torch
 
 def adamw(params: list, cfg) -> torch.optim.AdamW:
     """AdamW at cfg.lr with cfg.weight_decay (OpenVLA vla-scripts/finetune.py; each loop sets its step's lr,
-    `lr_at`) in torch's fused kernel: the same update rule in one pass over all tensors, not a dozen small ops
-    per tensor (equal up to float rounding; part of the cheaper tiny step of docs/tiny_run.md)."""
+    `lr_at`) in torch's fused kernel: the same update rule (equal up to float rounding) in one pass over all
+    tensors rather than several small ops per tensor, which add up over a small model's many small tensors
+    (docs/tiny_run.md)."""
     return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
 
 

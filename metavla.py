@@ -196,7 +196,7 @@ class MetaVLAConfig:
         sequence is a cheaper training step (docs/tiny_run.md). The 256 action ids follow the text ids, as the
         byte tokenizer's do, so no text piece is overwritten; one more id pads.
         """
-        # 64 px toy images in 16 px patches: 16 patches keep a training step near 0.2 s on one CPU core.
+        # 64 px toy images in 16 px patches: 16 patches keep the sequence, and so a CPU training step, short.
         tower = ViTConfig(image_size=64, patch_size=16, dim=128, depth=2, heads=4, mlp_dim=512,
                           class_token=False, feature_layer=-1, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
         if text_vocab is None:  # 3 specials + 256 bytes + 256 action ids = 515 ids
@@ -959,8 +959,8 @@ class MetaVLA(nn.Module):
 
         `mar_vector` (B, dm) overrides MAR's output (the hook): logits = W h + W_m m at every position.
         `all_logits=False` (training, with labels): the LM head runs only at the positions that predict a
-        label (13 of the tiny run's ~45) and `logits` is None; the loss and metrics are the same numbers.
-        The LM head over every position and its backward were about a tenth of a tiny training step.
+        label (13 of the tiny run's ~45) and `logits` is None; the loss and metrics are the same numbers, and
+        the step is cheaper by the head's work at the other positions (docs/tiny_run.md).
         """
         B, T = input_ids.shape
         if attention_mask is None:
@@ -1008,7 +1008,8 @@ class MetaVLA(nn.Module):
             out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = metrics
             # eq. (2) is a bound on the batch's summed log-likelihood, with one KL for the batch (one target set,
             # one z). The CE terms here are means per labelled token, so the KL is too: divided by the batch's
-            # labelled tokens (B x 8 actions and EOS; B x 13 with 5 plan tokens), not by B, which weighed it 8-13x.
+            # labelled tokens (B x 8 actions and EOS; B x 13 with 5 plan tokens), not by B, which would weigh it
+            # 8-13x as much.
             kl_term = 0.0 if kl is None else kl / (full_labels != IGNORE_INDEX).sum()
             out.loss = out.ce + (0.0 if out.plan_ce is None else out.plan_ce) + kl_term
         return out
@@ -1050,7 +1051,7 @@ class MetaVLA(nn.Module):
         stats = self.dataset_statistics[key]["action"]
         A, n_plan = len(stats["q01"]), self.config.plan_tokens
         was_training = self.training
-        if was_training:  # walking every module costs ~0.4 ms: only when needed
+        if was_training:  # eval() walks every module (docs/benchmarks.md): only when needed
             self.eval()
         input_ids, attention_mask, _ = self.tokenize(instructions)
         mask = self.expand_mask(attention_mask, 1)

@@ -76,8 +76,8 @@ def template_pieces(template: str) -> tuple[str, str]:
 # Stage 0 (toy world): pre-train the vision tower on the demos' states
 #
 # OpenVLA's towers arrive pre-trained (DINOv2, SigLIP). A tiny tower trained from scratch together with the
-# decoder collapses instead: after 600 steps on toy_goal the action loss with every image swapped for another
-# frame's equals the loss with the right images (docs/tiny_run.md, "Seeing"). The stand-in is a
+# decoder collapses instead: the action loss with every image swapped for another frame's equals the loss
+# with the right images (docs/tiny_run.md, "Seeing"). The stand-in is a
 # short supervised stage on what the toy demos store besides the frames, the world's state. Per patch: which
 # things have their centre in it, where they are in table units, and the gripper's look
 # (toy_world.patch_targets). A linear head reads them off the patch features and is dropped afterwards; with

@@ -56,8 +56,8 @@ TOY_AUX = "toy_aux"  # the auxiliary tasks as one pseudo-suite (make_toy_demos w
 # would change. 2: DART demos, close radius 0.04 (see the expert's constants below). 3: DART on the gripper too.
 # 4: 100 demos per task.
 TOY_WORLD_VERSION = 4
-# Demos per task: twice LIBERO's 50. With 50 the tiny policy's plan missed the target in twice as many held-out
-# demo frames as trained ones: it learnt layouts by heart (docs/tiny_run.md). The first 50 are the same as before.
+# Demos per task: twice LIBERO's 50, since with 50 the tiny policy learnt the layouts by heart (docs/tiny_run.md,
+# "Finding"). One seeded stream per task makes them, so a task's first 50 are the demos a make of 50 writes.
 TOY_DEMOS_PER_TASK = 100
 N_INIT_STATES = 50  # LIBERO ships 50 initial states per task (libero/libero/init_files)
 ACTION_DIM = 7  # [dx, dy, dz, dax, day, daz, grip] per arm, LIBERO's OSC_POSE delta layout (robosuite)
@@ -88,9 +88,8 @@ DEMO_GRIP_FLIP = 0.05
 # dz and the rotations are exactly 0, not noise: BOUNDS_Q99 stretches any noise, however small, over the
 # whole [-1, 1] range, so noise there would make 5 of the 7 action tokens unpredictable; constant dims
 # are mapped to 0 instead (OpenVLA action_tokenizer.py), a token the model learns at once.
-# Episode limits: about twice the expert's longest episode over the 50 initial states (measured: 36, 35,
-# 30, 63, 34 steps; means 22, 22, 20, 41, 22; the version-3 demos: at most 46, 44, 39, 75, 41).
-# tests/test_data.py checks the expert within MAX_STEPS / 1.5.
+# Episode limits: about twice the expert's longest episode over the 50 initial states (docs/design.md, "The toy
+# world"); tests/test_data.py checks the expert within MAX_STEPS / 1.5.
 MAX_STEPS = {"toy_spatial": 80, "toy_object": 80, "toy_goal": 70, "toy_long": 150, TOY_AUX: 80}
 
 

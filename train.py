@@ -291,9 +291,8 @@ def _add_flag(p, name, type_name, text, default, tiny_default=None):
 # zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). The decoder names its plan
 # before each action (plan_tokens; toy_curriculum.py, "Plans"); stage 1 is off, as it asks the same. The lr cools down to 0
 # over the last quarter of each stage: OpenVLA keeps its lr constant, but the tiny run stops far from converged
-# (3000 x 32 samples: 1.01 passes over its 94,810 target frames), and the cooldown lowers the loss it stops at.
-# The step counts fit the run in about ten minutes on two CPU cores, with a margin; the figures that chose them
-# are in docs/tiny_run.md.
+# (about one pass over its target frames), and the cooldown lowers the loss it stops at. The step counts fit the
+# run in ten minutes on two CPU cores, with a margin; the figures that chose them are in docs/tiny_run.md.
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
                      log_every=25, eval_trials=5, vision_steps=1000, freeze_vision=True, image_aug=False,
                      plan_tokens=5)
@@ -955,7 +954,7 @@ def closed_loop(ckpt: Path, suites: list, trials: int, device, results: Path, fl
     batch = max(len(toy_world.SUITES[s]) for s in toy) * trials
     # On CPU, one worker process per thread the run had (at most one per suite), each with its share of the cores
     # (evaluate.py): decoding a batch of 50 one token at a time is mostly per-op overhead, which a second thread
-    # does not share but a second process does (docs/tiny_run.md has the timings; the successes are the same).
+    # does not share but a second process does (docs/tiny_run.md).
     workers = 1 if torch.device(device).type != "cpu" else min(len(toy), torch.get_num_threads())
     result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", ",".join(toy), "--trials", str(trials),
                                 "--envs-per-worker", str(batch), "--workers", str(workers),
