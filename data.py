@@ -473,7 +473,8 @@ class EpisodeDataset:
 
 
 # Open handles, per process (a forked DataLoader worker opens its own): (pid, path) -> h5py.File and
-# (pid, path, key) -> h5py.Dataset. Looking a dataset up by path costs about ten times reading one frame.
+# (pid, path, key) -> h5py.Dataset. Looking a dataset up by path costs more than reading a frame of it
+# (docs/benchmarks.md).
 _H5_FILES: dict = {}
 _H5_DATASETS: dict = {}
 
@@ -763,7 +764,8 @@ class LeRobotDataset(EpisodeDataset):
 # ----------------------------------------------------------------------------------------------------
 # 5. Banks (paper sec. 3.2.2): target/context split, TargetBank, ContextBank
 
-Y_WIDTH = 14  # context actions are padded to the widest action (bimanual) with a mask (DESIGN "MAR")
+# Context actions are padded to the widest action (bimanual) with a mask (docs/design.md, "The context memory")
+Y_WIDTH = 14
 
 
 class DatasetView:
