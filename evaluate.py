@@ -798,8 +798,8 @@ def build_parser() -> argparse.ArgumentParser:
            "draw from the run's context bank, re-encoded by the checkpoint")
     a("--data", metavar="DIR", help="with --context redraw: the run's data directory, if not where its "
                                     "train_config.json says")
-    a("--world", default="toy", help="toy (default), or a toy world where only the context tells the right action: "
-                                     "hidden-embodiment, hidden-goal (toy_controls.py; its suite is toy_goal)")
+    a("--world", default="toy", help="a toy world where only the context tells the right action, hidden-embodiment "
+                                     "or hidden-goal (toy_controls.py; its suite is toy_goal); toy: the toy suites")
     a("--fact", metavar="F", help="with --world: the environment's fact, a transform (hidden-embodiment: identity, "
                                   "flip-x, flip-y, flip-xy) or each object's destination (hidden-goal: e.g. 0,2,1,0)")
     a("--memory-fact", metavar="F", help="with --world: the fact the context memory is drawn under (default --fact; "

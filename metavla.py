@@ -1009,12 +1009,14 @@ class MetaVLA(nn.Module):
                     rows = rows + mar_bias_at(bias, query, where[:, 0], where[:, 1])
                 metrics = labelled_metrics(rows, target, self.action_tokenizer, self.config.plan_tokens)
             out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = metrics
-            # eq. (2) is a bound on the batch's summed log-likelihood, with one KL for the batch (one target set,
-            # one z). The CE terms here are means per labelled token, so the KL is too: divided by the batch's
-            # labelled tokens (B x 8 actions and EOS; B x 13 with 5 plan tokens), not by B, which would weigh it
-            # 8-13x as much.
-            kl_term = 0.0 if kl is None else kl / (full_labels != IGNORE_INDEX).sum()
-            out.loss = out.ce + (0.0 if out.plan_ce is None else out.plan_ce) + kl_term
+            # eq. (2) per token: -ELBO / N_y = (sum of -log p(y_T | x_T, r_T, z) + KL) / N_y, N_y the batch's action
+            # labels (B x 7 actions and EOS): one KL for the batch (one target set, one z), divided as the NLL is.
+            # The plan tokens' CE is the toy curriculum's own term (toy_curriculum.py, "Plans"), beside eq. (2).
+            nll = out.ce  # mean over the action labels
+            n_y = ((full_labels != IGNORE_INDEX) & ~plan_positions(full_labels, self.config.plan_tokens)).sum()
+            kl_term = 0.0 if kl is None else kl / n_y
+            plan_term = 0.0 if out.plan_ce is None else out.plan_ce
+            out.loss = nll + kl_term + plan_term
         return out
 
     def label_actions(self, full_labels):

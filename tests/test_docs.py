@@ -160,7 +160,7 @@ class _Parsed(Exception):
     pass
 
 
-@pytest.mark.parametrize("module", ["train", "evaluate", "table1", "bench", "anp", "data"])
+@pytest.mark.parametrize("module", ["train", "evaluate", "table1", "controls", "bench", "anp", "data"])
 def test_every_flag_says_what_it_does(module, monkeypatch):
     """--help teaches: each flag of each command has a line of its own, not only its default."""
     seen = []

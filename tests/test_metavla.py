@@ -281,10 +281,11 @@ def test_training_logits_at_labelled_positions_only_give_the_same_loss_and_gradi
         torch.testing.assert_close(grads[1][n], grads[0][n], rtol=1e-4, atol=1e-6, msg=n)
 
 
-def test_the_kl_is_weighted_per_labelled_token_as_the_ce():
-    """Eq. (2) bounds the batch's summed log-likelihood with one KL for the batch. The CE terms are means per
-    labelled token, so the loss adds the KL divided by the batch's labelled tokens (3 samples x (7 actions,
-    EOS and 2 plan tokens) = 30), not by the 3 samples, which would weigh it 10x."""
+def test_the_kl_is_weighted_per_action_label_as_the_nll():
+    """Eq. (2) bounds the batch's summed log-likelihood of its actions with one KL for the batch. The NLL is a mean
+    per action label, so the loss adds the KL divided by the batch's action labels (3 samples x (7 actions and
+    EOS) = 24): not by the 3 samples (8x as much), nor by all 30 labels with the 2 plan tokens, whose CE is the toy
+    curriculum's own term beside eq. (2)."""
     torch.manual_seed(0)
     model = mv.MetaVLA(mv.MetaVLAConfig.tiny(plan_tokens=2, mar=True, mar_stochastic=True)).train()
     model.set_context(torch.randn(6, 128), torch.rand(6, 14) * 2 - 1, torch.ones(6, 14, dtype=torch.bool))
@@ -295,7 +296,7 @@ def test_the_kl_is_weighted_per_labelled_token_as_the_ce():
     out = model(torch.randn(3, 3, 64, 64), ids, mask, labels, all_logits=False)
     assert (labels != mv.IGNORE_INDEX).sum() == 3 * (7 + 1 + 2)
     assert out.kl.item() > 1e-4  # the posterior sees the batch's actions, the prior the context's
-    torch.testing.assert_close(out.loss, out.ce + out.plan_ce + out.kl / 30)
+    torch.testing.assert_close(out.loss, out.ce + out.kl / 24 + out.plan_ce)
 
 
 def mar_model(seed=0):
