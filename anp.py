@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -470,22 +471,49 @@ def plot_gp(models, path, generator, n_curves=3, n_context=10):
 
 
 # ----------------------------------------------------------------------------------------------------
-# Command line: python anp.py --gp [--steps N] [--seed S] [--out PNG] [--json]
+# Command line: python anp.py --gp [--steps N] [--seed S] [--out PNG|DIR] [--json]
+
+FIGURE = "anp_gp.png"  # the figure's name when --out is a directory
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with its errors in one line and no usage block, as train.py's and evaluate.py's."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see python {self.prog} --help)\n")
+
+
+def figure_path(parser, out: str) -> Path:
+    """--out: a .png file (its directory made if missing), or an existing directory, which gets FIGURE.
+    matplotlib would add .png to any other name, and write somewhere the printed path does not say."""
+    path = Path(out)
+    if path.is_dir():
+        return path / FIGURE
+    if path.suffix.lower() != ".png":
+        parser.error(f"--out {out}: expected a .png file or an existing directory (which gets {FIGURE})")
+    blocking = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        parser.error(f"--out {out}: {blocking} is a file, not a directory")
+    return path
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description="Train an NP and an ANP on 1-D GP curves and compare them.")
+    parser = OneLineParser(prog="anp.py", description="Train an NP and an ANP on 1-D GP curves and compare them.")
     parser.add_argument("--gp", action="store_true", help="run the GP regression demo")
     parser.add_argument("--steps", type=int, default=3000, help="training steps per model")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (cosine decay)")
     parser.add_argument("--seed", type=int, default=0, help="weight init and training curves")
-    parser.add_argument("--out", default="docs/anp_gp.png", help="where to save the figure")
+    parser.add_argument("--out", default=f"docs/{FIGURE}",
+                        help=f"the figure: a .png file, or an existing directory that gets {FIGURE}")
     parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     args = parser.parse_args(argv)
     if not args.gp:
         parser.error("nothing to do: pass --gp")
-    if args.steps < 1 or args.lr <= 0:
-        parser.error(f"--steps must be >= 1 and --lr > 0, got {args.steps} and {args.lr}")
+    if args.steps < 1:
+        parser.error(f"--steps must be at least 1, got {args.steps}")
+    if not (math.isfinite(args.lr) and args.lr > 0):  # nan passes `lr <= 0`; Adam takes inf and yields NaN weights
+        parser.error(f"--lr must be a positive number, got {args.lr}")
+    figure = figure_path(parser, args.out)
     t0 = time.time()
     # One thread: these small matmuls gain little from a second one (about 36 vs 42 ms per ANP step on
     # 2 cores), and OpenMP threads that spin on a shared machine slowed a run tenfold.
@@ -497,13 +525,13 @@ def main(argv=None):
     eval_gen = torch.Generator().manual_seed(1234)  # the same held-out curves for every run and model
     held_out = [gp_batch(eval_gen) for _ in range(16)]
     results = {name: evaluate_gp(model, held_out) for name, model in models.items()}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    plot_gp(models, args.out, torch.Generator().manual_seed(5678))
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    plot_gp(models, figure, torch.Generator().manual_seed(5678))
     seconds = time.time() - t0
     print(f"\n{'model':<6} {'context NLL/point':>18} {'target NLL/point':>17}")
     for name, r in results.items():
         print(f"{name:<6} {r['context_nll']:>18.3f} {r['target_nll']:>17.3f}")
-    print(f"{args.steps} steps per model, {seconds:.0f} s; figure: {args.out}")
+    print(f"{args.steps} steps per model, {seconds:.0f} s; figure: {figure}")
     if args.json:
         summary = {"np": results["NP"], "anp": results["ANP"], "steps": args.steps, "seconds": round(seconds, 1)}
         print(json.dumps(summary))

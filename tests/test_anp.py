@@ -174,6 +174,37 @@ def test_bad_input_is_rejected_with_a_message():
         anp.main(["--gp", "--no-such-flag"])
 
 
+@pytest.mark.parametrize("flags,message", [
+    (["--lr", "nan"], "--lr must be a positive number, got nan"),
+    (["--lr", "inf"], "--lr must be a positive number, got inf"),
+    (["--lr", "0"], "--lr must be a positive number, got 0.0"),
+    (["--steps", "0"], "--steps must be at least 1, got 0"),
+    (["--out", "figure"], "--out figure: expected a .png file or an existing directory (which gets anp_gp.png)"),
+    (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+])
+def test_bad_gp_flags_are_one_line_before_training(flags, message, capsys, monkeypatch):
+    monkeypatch.setattr(anp, "train_gp", lambda *args: pytest.fail("trained before refusing the flags"))
+    with pytest.raises(SystemExit) as e:
+        anp.main(["--gp", *flags])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(lines) == 1 and lines[0].startswith(f"anp.py: error: {message}"), lines
+
+
+def test_gp_figure_goes_where_it_is_said_to(tmp_path, capsys, monkeypatch, one_thread):
+    """--out: an existing directory gets anp_gp.png, a .png path is that file (its directory made); the printed
+    path is the written file. A file where a directory should be is refused before training."""
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(SystemExit) as e:
+        anp.main(["--gp", "--steps", "1", "--out", str(tmp_path / "a_file" / "fig.png")])
+    assert e.value.code == 2 and f"{tmp_path / 'a_file'} is a file, not a directory" in capsys.readouterr().err
+    png = tmp_path / "new" / "fig.png"
+    for out, written in ((tmp_path, tmp_path / anp.FIGURE), (png, png)):
+        anp.main(["--gp", "--steps", "1", "--out", str(out)])
+        assert capsys.readouterr().out.strip().splitlines()[-1].endswith(f"figure: {written}")
+        assert written.read_bytes().startswith(b"\x89PNG")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", anp.FIGURE, "new"]
+
+
 @pytest.fixture
 def one_thread():
     # Small matmuls: OpenMP threads spend more on keeping in step than they save, and more so on shared cores.
