@@ -770,6 +770,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_results_path(path: Path) -> None:
+    """--results: a file, new or a results file to resume; not a directory, nor inside a file."""
+    if path.is_dir():
+        raise EvalError(f"--results {path}: is a directory, expected a JSON-lines file (e.g. {path / 'results.jsonl'})")
+    blocking = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise EvalError(f"--results {path}: {blocking} is a file, not a directory")
+
+
 def default_results_path(args, suites_text: str) -> Path:
     who = "expert" if args.policy == "expert" else Path(str(args.checkpoint).rstrip("/")).name
     tag = f"{who}_{suites_text.replace(',', '+')}"
@@ -788,6 +797,8 @@ def evaluate(argv=None) -> dict:
             raise EvalError(f"--{flag.replace('_', '-')}: must be at least 1, got {getattr(args, flag)}")
     if args.max_steps is not None and args.max_steps < 1:
         raise EvalError(f"--max-steps: must be at least 1, got {args.max_steps}")
+    if args.results is not None:
+        check_results_path(Path(args.results))
     suites = parse_suites(args.suite)
     if args.data and args.context != "redraw":
         raise EvalError(f"--data {args.data}: only --context redraw reads data (the memory is the checkpoint's otherwise)")
@@ -807,7 +818,8 @@ def evaluate(argv=None) -> dict:
         except Exception as e:
             raise EvalError(f"--checkpoint: {one_line(e)}") from None
         if not (Path(checkpoint) / "config.json").is_file():
-            raise EvalError(f"--checkpoint: {checkpoint} has no config.json")
+            hint = loading.run_directory_hint(args.checkpoint)
+            raise EvalError(f"--checkpoint: {checkpoint} has no config.json{hint}")
     try:
         tasks = parse_tasks(args.tasks, suites)
         for suite in suites:

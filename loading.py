@@ -50,7 +50,9 @@ def read_json(path: Path, error=None) -> dict:
     except FileNotFoundError:
         raise error(f"{path}: missing") from None
     except json.JSONDecodeError as e:
-        raise error(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+        # json's messages that point at a place end in "at" ("Unterminated string starting at"): one "at" here
+        where = f"at line {e.lineno}, column {e.colno}"
+        raise error(f"{path}: not valid JSON ({e.msg.removesuffix(' at')} {where})") from None
 
 
 def read_jsonl(path: Path, error=None) -> list:
@@ -387,3 +389,10 @@ def resolve_path(path) -> Path:
         raise CheckpointError(f"{p}: expected a checkpoint directory, found a file")
     looks_like_hub = re.fullmatch(HUB_ID, text) and not text.startswith(".")
     raise CheckpointError(f"{p}: no such directory" + (f" (a hub model is written hf:{text})" if looks_like_hub else ""))
+
+
+def run_directory_hint(path) -> str:
+    """For an error about a directory given where a checkpoint is expected: train.py's run directory holds its
+    checkpoint in checkpoint/, and this says so ('' for any other directory)."""
+    ckpt = Path(path) / "checkpoint"
+    return f"; this looks like a run directory; its weights are in {ckpt}" if (ckpt / "config.json").is_file() else ""

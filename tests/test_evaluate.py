@@ -331,6 +331,27 @@ def test_broken_checkpoint_is_one_line(tmp_path, capsys):
     assert rc == 2 and err.startswith("evaluate.py: error: --policy vla") and err.count("\n") == 1
 
 
+def test_a_results_path_that_cannot_be_a_file_is_one_line(tmp_path, capsys):
+    """--results names a file: a directory there (which the results file would be written into as if a file), or a
+    file where its directory should be, is refused before any episode runs."""
+    (tmp_path / "a_file").write_text("x")
+    for results, message in ((tmp_path, f"--results {tmp_path}: is a directory, expected a JSON-lines file (e.g. "
+                                        f"{tmp_path / 'results.jsonl'})"),
+                             (tmp_path / "a_file" / "r.jsonl", f"{tmp_path / 'a_file'} is a file, not a directory")):
+        rc, _, err, _ = run_cli(["--policy", "expert", "--suite", "toy_spatial", "--results", results], capsys)
+        assert rc == 2 and message in err and err.count("\n") == 1 and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+def test_a_run_directory_given_as_the_checkpoint_names_its_checkpoint(tmp_path, capsys):
+    (tmp_path / "run" / "checkpoint").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoint" / "config.json").write_text("{}")
+    rc, _, err, _ = run_cli(["--checkpoint", tmp_path / "run", "--suite", "toy_spatial", "--results",
+                             tmp_path / "r.jsonl"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and err.strip().endswith(
+        f"has no config.json; this looks like a run directory; its weights are in {tmp_path / 'run' / 'checkpoint'}")
+
+
 def test_bad_flag_value_is_one_line(capsys):
     with pytest.raises(SystemExit) as e:
         evaluate.main(["--suite", "toy_spatial", "--trials", "many"])
