@@ -395,7 +395,7 @@ def measure_attention(args, train_flags, line: dict) -> dict:
     vision_from = Path(line["vision_from"]) if line.get("vision_from") else None
     with tempfile.TemporaryDirectory() as tmp:
         run = train.start_run(run_argv(args, line["row"], line["seed"], Path(tmp) / "run", train_flags, vision_from))
-        run.metrics_file.close()
+        run.close()  # a look at the run as it started: nothing trains, --out is given back
     bank, aux = run.context_bank, set(run.context_bank.datasets) - set(run.suites)
     frames = [run.target_bank.next_batch() for _ in range(ATTENTION_BATCHES)]
     stages = {}

@@ -30,14 +30,16 @@ Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sam
 Checkpoints are the directory of docs/design.md ("Checkpoints"), swapped into place so that a crash at any point leaves one
 (loading.atomic_directory); `--resume` restores optimiser, step, RNG and bank state, so a resumed CPU run ends
 with exactly the weights of an uninterrupted one. A run never writes over another: a non-empty --out needs
---resume or --overwrite. Bad input (flags, data, checkpoints) is refused in one line before anything trains,
-and a non-finite loss or weight ends the run without saving.
+--resume or --overwrite, and a directory that a live run holds (RunLock) is refused. Bad input (flags, data,
+checkpoints) is refused in one line before anything trains, and a non-finite loss or weight ends the run without
+saving.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
 import dataclasses
+import fcntl
 import json
 import math
 import os
@@ -110,8 +112,9 @@ class TrainConfig:
     def __post_init__(self):
         if self.recipe not in RECIPES:
             raise ValueError(f"--recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
-        if self.K < 1 or self.b_C < 1 or self.batch_size < 1 or self.vision_batch_size < 1:
-            raise ValueError("--K, --b-C, --batch-size and --vision-batch-size must be positive")
+        for name in ("K", "b_C", "batch_size", "vision_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         if self.max_steps < 1:  # 0 steps would save a checkpoint of a step that never ran
             raise ValueError(f"--max-steps must be at least 1, got {self.max_steps}")
         if not (math.isfinite(self.lr) and self.lr > 0):
@@ -149,7 +152,8 @@ class TrainConfig:
             raise ValueError(f"--cooldown must be a share of the steps in [0, 1], got {self.cooldown}")
         if not 0.0 < self.context_fraction < 1.0:
             raise ValueError(f"--context-fraction must be in (0, 1), got {self.context_fraction}")
-        toy_world.aux_tasks(self.aux)  # raises on an unknown --aux setting
+        if self.aux not in toy_world.AUX_SETTINGS:
+            raise ValueError(f"--aux must be one of {', '.join(toy_world.AUX_SETTINGS)}, got {self.aux!r}")
         if self.aux_data and self.aux != "none":  # both name the auxiliary tasks: silently dropping one would surprise
             raise ValueError(f"--aux {self.aux} and --aux-data {self.aux_data}: give one (--aux picks toy auxiliary "
                              "tasks, --aux-data takes every dataset in a directory)")
@@ -247,7 +251,8 @@ def flag_help() -> dict:
         "image_aug": "random 0.9-area crop and colour jitter during training (OpenVLA's LIBERO fine-tunes)",
         "vision_steps": "stage 0 (toy world only): steps pre-training the tower on the demos' states (0 = none)",
         "vision_batch_size": "stage 0's batch size",
-        "vision_from": "read stage 0's tower from an earlier run's vision_tower.safetensors instead of training it",
+        "vision_from": "read stage 0's tower from an earlier run's vision_tower.safetensors (the file, or that run's "
+                       "directory) instead of training it",
         "freeze_vision": "keep the vision towers fixed while the VLA trains",
         "ground_steps": "stage 1 (toy world only): steps of 'where should the gripper go?' questions (0 = none)",
         "plan_tokens": "toy world only: tokens of a plan named before each action: 0 (none), "
@@ -270,6 +275,15 @@ def flag_help() -> dict:
                        "position of the context frames)",
         "center_crop": "take the 0.9-area centre crop at evaluation (the model's setting for its checkpoint)",
     }
+
+
+def differing_values(name: str, was, now) -> tuple[str, str]:
+    """Two values of a flag, as a message says them: ("--lora-rank 32", "0"); a switch as both its flags,
+    ("--image-aug", "--no-image-aug")."""
+    flag = name.replace("_", "-")
+    if isinstance(was, bool):
+        return f"--{'' if was else 'no-'}{flag}", f"--{'' if now else 'no-'}{flag}"
+    return f"--{flag} {was!r}", repr(now)
 
 
 def _add_flag(p, name, type_name, text, default, tiny_default=None):
@@ -531,12 +545,49 @@ def load_vision_tower(model: mv.MetaVLA, path: Path) -> None:
     model.towers.load_state_dict(tensors)
 
 
+def vision_tower_file(flag: str) -> Path:
+    """--vision-from: stage 0's tower file, or the run directory that holds it."""
+    path = Path(flag)
+    if path.is_dir():
+        if not (path / VISION_TOWER).is_file():
+            raise TrainError(f"--vision-from {flag}: a directory without {VISION_TOWER} (a run with --vision-steps "
+                             "writes it into its --out)")
+        return path / VISION_TOWER
+    if not path.is_file():
+        raise TrainError(f"--vision-from {flag}: no such file (a run with --vision-steps writes {VISION_TOWER})")
+    return path
+
+
+TRAIN_STATE_KEYS = ("step", "train_config", "tiny", "model_overrides", "optimizer", "rng", "target_bank",
+                    "context_bank", "last_draw", "training_context")  # what save_checkpoint writes
+
+
 def load_train_state(out: Path) -> dict:
     loading.recover_directory(out / "checkpoint")  # a save that a crash interrupted between its renames
-    path = out / "checkpoint" / "train_state.pt"
+    ckpt = out / "checkpoint"
+    path = ckpt / "train_state.pt"
     if not path.exists():
         raise TrainError(f"--resume {out}: no {path} (a run saves it with --save-every N and at its end)")
-    return torch.load(path, weights_only=False)
+    try:
+        state = torch.load(path, weights_only=False)
+    except Exception:  # cut short or not torch.save's: OSError, RuntimeError, EOFError, pickle's errors
+        state = None
+    if not isinstance(state, dict) or any(k not in state for k in TRAIN_STATE_KEYS):
+        try:  # the weights beside it are read by --init, which needs no train_state.pt
+            for file in loading.checkpoint_files(ckpt):
+                loading.read_header(file)
+            usable = f"the weights in {ckpt} are whole and can start a new run: --init {ckpt} --out NEW"
+        except loading.CheckpointError as e:
+            usable = f"the weights beside it are damaged too ({e})"
+        raise TrainError(f"--resume {out}: {path} is damaged (cut short, or not a train.py state), so the run cannot "
+                         f"continue; {usable}")
+    return state
+
+
+def trained_model_flags(run: Path, overrides: dict) -> dict:
+    """The MODEL_FLAGS a run was trained with: those it was given, else its model's (checkpoint/config.json)."""
+    config = loading.read_json(run / "checkpoint" / "config.json").get("metavla", {})
+    return {n: overrides[n] if n in overrides else config.get(n) for n in MODEL_FLAGS}
 
 
 def load_weights(model: mv.MetaVLA, ckpt: Path):
@@ -574,15 +625,98 @@ RUN_FILES = ("checkpoint", "metrics.jsonl", "train_config.json", "curves.png", "
 
 
 def check_out(out: Path, overwrite: bool) -> None:
-    """A new run's --out: new or empty, unless --overwrite. A second run must not replace a finished run's
-    checkpoint without a word (the `--tiny` default, runs/tiny, is the same directory every time)."""
+    """A new run's --out: new or empty (a lock file aside), unless --overwrite. A second run must not replace a
+    finished run's checkpoint without a word (the `--tiny` default, runs/tiny, is the same directory every time).
+    --resume is named only where there is a train_state.pt to resume from: a run killed in its first save leaves
+    none (only a .checkpoint.tmp-* beside its metrics)."""
     if out.exists() and not out.is_dir():
         raise TrainError(f"--out {out}: is a file, expected a directory")
-    held = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    held = sorted(p.name for p in out.iterdir() if p.name != LOCK) if out.is_dir() else []
     if held and not overwrite:
         shown = ", ".join(held[:3]) + (", ..." if len(held) > 3 else "")
+        resumable = any((out / name / "train_state.pt").is_file() for name in ("checkpoint", ".checkpoint.new",
+                                                                               ".checkpoint.old"))
+        if not resumable:
+            raise TrainError(f"--out {out}: not empty (holds {shown}) and without a checkpoint/train_state.pt to "
+                             "resume from; pass --overwrite to replace it, or another --out")
         raise TrainError(f"--out {out}: not empty (holds {shown}); pass --resume {out} to continue its run, "
                          "--overwrite to replace it, or another --out")
+
+
+LOCK = ".train.lock"  # in --out while a run writes there: flock'ed, holding the run's PID
+
+
+class RunLock:
+    """A run's claim on its directory: OUT/.train.lock, locked (flock) for as long as the run lives, holding its
+    PID. A second run into the same directory is refused, naming that PID, before it writes anything. The kernel
+    drops a lock when its process ends, however it ends, so the file a killed run leaves blocks nothing (a
+    --resume takes it over). A run that ends, or is refused, removes the file, and the directories `claim` made
+    while they are empty.
+
+    Removing a lock file is safe because `claim` checks, once it holds the lock, that the path still names the
+    file it locked: a process that opened the file before its holder removed it has locked a file no one else
+    will open, and tries again."""
+
+    def __init__(self):
+        self.fd, self.path, self.made = None, None, []
+
+    def claim(self, out: Path, flag: str) -> None:
+        if out.exists() and not out.is_dir():
+            raise TrainError(f"{flag} {out}: is a file, expected a directory")
+        self.made = [d for d in (out, *out.parents) if not d.exists()]  # deepest first
+        path = out / LOCK
+        while True:
+            out.mkdir(parents=True, exist_ok=True)
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            except FileNotFoundError:  # a refused run removed the directory it had made: make it again
+                continue
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise TrainError(f"{flag} {out}: in use by another train.py run (PID {self._holder(path)}); wait for "
+                                 "it to end" + (", or pass another --out" if flag == "--out" else "")) from None
+            try:
+                same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)  # its holder removed the file after this process opened it
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd, self.path = fd, path
+
+    @staticmethod
+    def _holder(path: Path) -> str:
+        """The PID in a held lock file; its holder writes it just after locking, so an empty file is waited on."""
+        for _ in range(20):
+            with contextlib.suppress(FileNotFoundError):
+                text = path.read_text().strip()
+                if text:
+                    return text
+            time.sleep(0.05)
+        return "unknown"
+
+    def release(self) -> None:
+        if self.fd is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.path)  # while still locked: see the class docstring
+            os.close(self.fd)
+            self.fd = None
+        for d in self.made:
+            try:
+                d.rmdir()  # only while empty: a run's files, or another run's lock, keep it
+            except OSError:
+                break
+        self.made = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
 
 
 def remove_run(out: Path) -> None:
@@ -683,12 +817,20 @@ class Run:
     last_draw: dict | None
     out: Path
     metrics_file: object
+    lock: RunLock  # the claim on --out, released when the run ends
     window: list = field(default_factory=list)
     t0: float = 0.0
 
     @property
     def is_main(self) -> bool:
         return self.rank == 0
+
+    def close(self) -> None:
+        """The run ends here: metrics.jsonl is closed and --out given back (for a run that does not train, e.g.
+        table1.py's look at a run as it started)."""
+        if self.metrics_file is not None:
+            self.metrics_file.close()
+        self.lock.release()
 
     def check_loss(self, step: int, loss: float) -> None:
         """Before the update, so the weights stay those of the last step; every rank agrees (losses_finite)."""
@@ -765,12 +907,24 @@ def train(argv=None) -> dict:
             r.curve_point(i + 1)
 
     r.t0 = time.time()
-    loop.run(r.optimizer, cfg.max_steps, lambda i: loop.lr_at(cfg, i), step, after=after, start=r.start, show=r.is_main)
-    return finish_run(r)
+    with r.lock:  # --out is given back however the run ends (a killed process's lock goes with it)
+        loop.run(r.optimizer, cfg.max_steps, lambda i: loop.lr_at(cfg, i), step, after=after, start=r.start,
+                 show=r.is_main)
+        return finish_run(r)
 
 
 def start_run(argv) -> Run:
-    """The input checks, then data, banks, model, the toy curriculum, the optimiser and a resumed state."""
+    """The input checks, then data, banks, model, the toy curriculum, the optimiser and a resumed state. The run's
+    directory is claimed first (RunLock, held by Run.lock until the run ends) and given back if this fails."""
+    lock = RunLock()
+    try:
+        return _start_run(argv, lock)
+    except BaseException:
+        lock.release()
+        raise
+
+
+def _start_run(argv, lock: RunLock) -> Run:
     rank, world, local = (int(os.environ.get(k, d)) for k, d in (("RANK", 0), ("WORLD_SIZE", 1), ("LOCAL_RANK", 0)))
     # Input first: every rank checks the flags and the data on its own before the process group exists, so that
     # bad input ends each process in one line (a rank that failed after it would leave the others to fail in the
@@ -786,13 +940,20 @@ def start_run(argv) -> Run:
             if args.out is not None and Path(args.out) != Path(args.resume):
                 raise TrainError(f"--resume {args.resume} and --out {args.out}: a resumed run writes to its own "
                                  "directory; drop --out")
+            if rank == 0 and Path(args.resume).is_dir():  # a missing run is refused by load_train_state
+                lock.claim(Path(args.resume), "--resume")
             resume = load_train_state(Path(args.resume))
             stored = TrainConfig(**resume["train_config"])
-            for f in fields(TrainConfig):
-                given = getattr(args, f.name)
-                if f.name not in RESUMABLE and given is not None and given != getattr(stored, f.name):
-                    raise TrainError(f"--resume {args.resume}: the checkpoint was trained with --{f.name.replace('_', '-')} "
-                                     f"{getattr(stored, f.name)!r}, not {given!r}; start a new --out instead")
+            trained = {f.name: getattr(stored, f.name) for f in fields(TrainConfig) if f.name not in RESUMABLE}
+            if any(getattr(args, n) is not None for n in MODEL_FLAGS):  # the model is rebuilt as the run built it
+                trained |= trained_model_flags(Path(args.resume), resume["model_overrides"])
+            for name, value in trained.items():
+                given = getattr(args, name)
+                if given is not None and given != value:
+                    (was, now), flag = differing_values(name, value, given), "--" + name.replace("_", "-")
+                    raise TrainError(f"--resume {args.resume}: the checkpoint was trained with {was}, not {now}; drop "
+                                     f"{now if isinstance(given, bool) else flag} to continue its run, or start a new "
+                                     "--out instead")
             changes = {n: getattr(args, n) for n in RESUMABLE if getattr(args, n) is not None}
             cfg = dataclasses.replace(stored, **{**changes, "out": args.resume})
             tiny, overrides = resume["tiny"], resume["model_overrides"]
@@ -800,14 +961,18 @@ def start_run(argv) -> Run:
                 raise TrainError(f"--max-steps {cfg.max_steps}: the run in {args.resume} has trained {resume['step']} "
                                  "steps already; pass as many or more")
         else:
+            if rank == 0:  # the one process that writes to --out claims it, then finds it empty
+                lock.claim(Path(cfg.out), "--out")
             check_out(Path(cfg.out), args.overwrite)
         if args.threads < 0:
             raise TrainError(f"--threads must be 0 (torch's choice) or more, got {args.threads}")
         device = pick_device(args.device, world, local)
-        if cfg.vision_from and not Path(cfg.vision_from).is_file():
-            raise TrainError(f"--vision-from {cfg.vision_from}: no such file (a run with --vision-steps writes {VISION_TOWER})")
-        if cfg.init and not cfg.init.startswith(loading.HUB_PREFIX):
-            loading.resolve_path(cfg.init)  # a missing --init now, not after the data has loaded
+        vision_from = vision_tower_file(cfg.vision_from) if cfg.vision_from and not resume else None
+        if cfg.init and not cfg.init.startswith(loading.HUB_PREFIX):  # a missing --init now, not after the data
+            init = loading.resolve_path(cfg.init)
+            if not (init / "config.json").is_file():
+                raise TrainError(f"--init {cfg.init}: {init / 'config.json'}: missing (expected a checkpoint "
+                                 f"directory){loading.run_directory_hint(cfg.init)}")
     meta = {"tiny": tiny, "model_overrides": overrides}
 
     if args.threads:
@@ -840,8 +1005,8 @@ def start_run(argv) -> Run:
         if not resume:  # the toy-only stages, each refused by its flag in the order they run, before any trains
             toy_curriculum.check(cfg, target_suites(cfg, suites))
         plans = run_plans(cfg, suites, aux, model)
-        if cfg.vision_from and not resume:
-            load_vision_tower(model, Path(cfg.vision_from))
+        if vision_from is not None:
+            load_vision_tower(model, vision_from)
     if resume:  # the checkpoint holds what the curriculum made
         stages, vision_tower = {}, None
         if cfg.freeze_vision:
@@ -885,7 +1050,7 @@ def start_run(argv) -> Run:
               f"device {device} x {world}", file=sys.stderr)
     metrics_file = open(out / "metrics.jsonl", "a" if resume else "w") if is_main else None
     return Run(cfg, meta, rank, world, device, suites, model, net, optimizer, target_bank, context_bank, generator,
-               plans, stages, start, last_draw, out, metrics_file)
+               plans, stages, start, last_draw, out, metrics_file, lock)
 
 
 def finish_run(r: Run) -> dict:

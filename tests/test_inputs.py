@@ -1,6 +1,7 @@
 """Bad input to train.py: each case is refused in one line that names the flag (or file) and what it expected,
 with exit code 2, before anything trains. `train.main` runs in-process; none of these builds a model."""
 import json
+import os
 
 import h5py
 import numpy as np
@@ -52,6 +53,11 @@ def write_suite(root, name: str, size: int):
     (["--log-every", "0"], "--log-every must be at least 1"),
     (["--device", "gpu0"], "--device gpu0: expected cpu, cuda or cuda:N"),
     (["--threads", "-2"], "--threads must be 0 (torch's choice) or more, got -2"),
+    (["--K", "0"], "--K must be at least 1, got 0"),
+    (["--b-C", "0"], "--b-C must be at least 1, got 0"),
+    (["--batch-size", "0"], "--batch-size must be at least 1, got 0"),
+    (["--vision-batch-size", "-1"], "--vision-batch-size must be at least 1, got -1"),
+    (["--aux", "nonsense"], "--aux must be one of none, 1single+1bimanual, 3single, 5single+1bimanual, got 'nonsense'"),
 ])
 def test_bad_flags_are_refused_before_the_data_loads(capsys, tmp_path, flags, message):
     line = refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(tmp_path / "run"), *flags])
@@ -89,9 +95,78 @@ def test_a_finished_run_is_never_replaced_without_overwrite(capsys, tmp_path):
     line = refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(out)])
     assert f"--out {out}: not empty" in line and f"--resume {out}" in line and "--overwrite" in line
     assert "--max-steps must be at least 1" in refused(capsys, ["--tiny", "--out", str(out), "--overwrite", "--max-steps", "0"])
-    assert f"--data {MISSING_DATA}" in refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(out), "--overwrite"])
+    line = refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(out), "--overwrite"])
+    assert f"--data {MISSING_DATA}" in line
     assert (out / "checkpoint" / "train_state.pt").read_bytes() == b"a good checkpoint"
     assert (out / "metrics.jsonl").read_text() == '{"step": 1}\n'
+
+
+def test_a_run_killed_in_its_first_save_is_offered_overwrite_not_resume(capsys, tmp_path):
+    """Killed while writing its first checkpoint, a run leaves its metrics and a .checkpoint.tmp-*, but no
+    train_state.pt: --resume would fail, so the refusal names --overwrite alone, which then goes on."""
+    out = tmp_path / "run"
+    (out / ".checkpoint.tmp-x1y2").mkdir(parents=True)
+    (out / "metrics.jsonl").write_text('{"step": 1}\n')
+    line = refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(out)])
+    assert f"--out {out}: not empty" in line and "without a checkpoint/train_state.pt to resume from" in line
+    assert "--overwrite" in line and "--resume" not in line
+    line = refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(out), "--overwrite"])
+    assert f"--data {MISSING_DATA}" in line
+
+
+def test_a_directory_a_live_run_holds_is_refused_naming_its_pid(capsys, tmp_path):
+    """A live run's lock (here this process's, on a file of its own) refuses --out and --resume alike, naming the
+    PID; the lock file a killed run leaves, no longer locked, neither blocks a run nor makes --out "not empty"."""
+    out = make_run(tmp_path / "run")
+    with train.RunLock() as held:
+        held.claim(out, "--out")
+        line = refused(capsys, ["--resume", str(out)])
+        assert line.endswith(f"--resume {out}: in use by another train.py run (PID {os.getpid()}); wait for it to end")
+        fresh = tmp_path / "fresh"
+        held.release()
+        held.claim(fresh, "--out")
+        line = refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(fresh)])
+        assert f"--out {fresh}: in use by another train.py run (PID {os.getpid()}); wait for it to end, or pass " \
+               "another --out" in line
+    assert not fresh.exists()  # released: the lock file and the directory the claim made are gone
+    fresh.mkdir()
+    (fresh / train.LOCK).write_text("12345\n")  # left by a run that was killed
+    assert f"--data {MISSING_DATA}: no such directory" in refused(capsys, ["--tiny", "--data", MISSING_DATA,
+                                                                         "--out", str(fresh)])
+    assert sorted(p.name for p in fresh.iterdir()) == []  # the refused run removed the file it had taken over
+
+
+def test_a_refused_run_leaves_no_directory_behind(capsys, tmp_path):
+    out = tmp_path / "new" / "run"
+    assert f"--data {MISSING_DATA}" in refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(out)])
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_run_directory_given_for_a_checkpoint_names_its_checkpoint(capsys, tmp_path):
+    run = make_run(tmp_path / "run")
+    (run / "checkpoint" / "config.json").write_text("{}")
+    line = refused(capsys, ["--tiny", "--init", str(run), "--data", MISSING_DATA, "--out", str(tmp_path / "out")])
+    assert line.endswith(f"--init {run}: {run / 'config.json'}: missing (expected a checkpoint directory); this looks "
+                         f"like a run directory; its weights are in {run / 'checkpoint'}")
+    line = refused(capsys, ["--tiny", "--init", str(tmp_path), "--data", MISSING_DATA, "--out", str(tmp_path / "out")])
+    assert line.endswith("missing (expected a checkpoint directory)")  # not a run directory: no hint
+
+
+def test_vision_from_a_directory_without_the_tower(capsys, tmp_path):
+    run = make_run(tmp_path / "run")
+    line = refused(capsys, ["--tiny", "--vision-from", str(run), "--data", MISSING_DATA, "--out", str(tmp_path / "o")])
+    assert f"--vision-from {run}: a directory without {train.VISION_TOWER}" in line
+
+
+def test_a_json_error_names_the_place_once(tmp_path):
+    (tmp_path / "config.json").write_text('{\n  "llm": "unterminated\n}\n')
+    with pytest.raises(loading.CheckpointError) as e:
+        loading.read_json(tmp_path / "config.json")
+    where = "at line 2, column 23"
+    assert str(e.value) == f"{tmp_path / 'config.json'}: not valid JSON (Invalid control character {where})"
+    (tmp_path / "config.json").write_text('{"llm": "unterminated')
+    with pytest.raises(loading.CheckpointError, match=r"\(Unterminated string starting at line 1, column 9\)$"):
+        loading.read_json(tmp_path / "config.json")
 
 
 def test_tiny_without_out_writes_runs_tiny_and_refuses_a_second_run(capsys, tmp_path, monkeypatch):

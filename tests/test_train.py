@@ -9,6 +9,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -356,7 +357,7 @@ def test_a_nan_loss_on_one_rank_ends_every_rank_at_that_step(toy, tmp_path):
 @pytest.mark.parametrize("flags,message", [
     (["--data", "/nonexistent/libero"], "--data /nonexistent/libero: no such directory"),
     (["--recipe", "ppo"], "--recipe must be one of"),
-    (["--aux", "7single"], "aux setting '7single'"),
+    (["--aux", "7single"], "--aux must be one of none, 1single+1bimanual, 3single, 5single+1bimanual, got '7single'"),
     (["--max-steps", "many"], "argument --max-steps: invalid int value: 'many'"),
     (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
     (["--each", "toy_kitchen"], "--each toy_kitchen: not a suite"),
@@ -382,6 +383,83 @@ def test_empty_suite_and_mismatched_resume(toy, tmp_path):
     run(toy, tmp_path / "a", "--max-steps", "1")
     with pytest.raises(train.TrainError, match="trained with --recipe 'metavla', not 'sft'"):
         train.train(["--resume", str(tmp_path / "a"), "--recipe", "sft"])
+
+
+def test_resume_refuses_model_flags_that_differ_from_the_runs(toy, tmp_path, capsys):
+    """A resumed run is rebuilt as its run built it: a model flag that differs (MAR's width, its reading, the
+    centre crop) is refused, naming the flag and both values; the run's own values pass."""
+    run(toy, tmp_path / "a", "--max-steps", "1")
+    model = json.loads((tmp_path / "a" / "checkpoint" / "config.json").read_text())["metavla"]
+    for flags, was, given in ((["--mar-hidden", "32"], f"--mar-hidden {model['mar_hidden']}", "32"),
+                              (["--mar-reading", "per-position"], "--mar-reading 'once'", "'per-position'"),
+                              (["--no-center-crop"], "--center-crop", "--no-center-crop")):
+        assert train.main(["--resume", str(tmp_path / "a"), "--max-steps", "7", *flags]) == 2
+        line = capsys.readouterr().err.strip().splitlines()[-1]
+        assert line == (f"train.py: error: --resume {tmp_path / 'a'}: the checkpoint was trained with {was}, not "
+                        f"{given}; drop {flags[0]} to continue its run, or start a new --out instead")
+    assert metric_steps(tmp_path / "a") == [1]  # nothing trained on
+    same = ["--mar-hidden", str(model["mar_hidden"]), "--mar-reading", model["mar_reading"], "--center-crop"]
+    assert train.main(["--resume", str(tmp_path / "a"), "--max-steps", "2", *same]) == 0
+    assert metric_steps(tmp_path / "a") == [1, 2]
+
+
+def test_a_damaged_train_state_names_the_file_and_the_weights_that_still_serve(toy, tmp_path, capsys):
+    """train_state.pt cut short: --resume is refused in one line naming it, and the line's advice works: the
+    weights beside it start a new run with --init."""
+    ckpt = run(toy, tmp_path / "a", "--max-steps", "1")
+    state = ckpt / "train_state.pt"
+    state.write_bytes(state.read_bytes()[:5000])
+    assert train.main(["--resume", str(tmp_path / "a"), "--max-steps", "2"]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line == (f"train.py: error: --resume {tmp_path / 'a'}: {state} is damaged (cut short, or not a train.py "
+                    f"state), so the run cannot continue; the weights in {ckpt} are whole and can start a new run: "
+                    f"--init {ckpt} --out NEW")
+    run(toy, tmp_path / "new", "--max-steps", "1", "--init", str(ckpt))
+    (ckpt / "model.safetensors").write_bytes((ckpt / "model.safetensors").read_bytes()[:5000])
+    assert train.main(["--resume", str(tmp_path / "a"), "--max-steps", "2"]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"{state} is damaged" in line and "the weights beside it are damaged too" in line and "--init" not in line
+
+
+def test_two_runs_into_one_out_the_second_is_refused_and_a_killed_runs_lock_blocks_nothing(toy, tmp_path):
+    """Two train.py processes started together into one --out: one trains, the other is refused in one line
+    naming the first one's PID, and what --out holds is the first one's alone. Killed (SIGKILL) after a save,
+    the first leaves its lock file, which --resume takes over and removes when it ends."""
+    out = tmp_path / "run"
+    argv = [sys.executable, "train.py", *FAST, "--data", str(toy), "--out", str(out), "--max-steps", "1000",
+            "--save-every", "1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    errs = {seed: tmp_path / f"stderr{seed}" for seed in (1, 2)}
+    procs = {}
+    for seed, err in errs.items():
+        with open(err, "w") as f:
+            procs[seed] = subprocess.Popen([*argv, "--seed", str(seed)], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                                           stderr=f)
+    deadline = time.time() + 240  # both would train far longer than this: a refusal comes fast or not at all
+    try:
+        while all(p.poll() is None for p in procs.values()):
+            assert time.time() < deadline, "neither run was refused"
+            time.sleep(0.1)
+        (lost, loser), = [(s, p) for s, p in procs.items() if p.poll() is not None]
+        (won, winner), = [(s, p) for s, p in procs.items() if p is not loser]
+        lines = errs[lost].read_text().strip().splitlines()
+        assert loser.returncode == 2 and lines == [
+            f"train.py: error: --out {out}: in use by another train.py run (PID {winner.pid}); wait for it to end, or "
+            "pass another --out"], lines
+        while not (out / "checkpoint" / "train_state.pt").exists():
+            assert winner.poll() is None and time.time() < deadline, errs[won].read_text()[-2000:]
+            time.sleep(0.1)
+        assert json.loads((out / "train_config.json").read_text())["seed"] == won
+        assert (out / train.LOCK).read_text() == f"{winner.pid}\n"
+    finally:
+        for p in procs.values():
+            p.kill()
+            p.wait()
+    assert (out / train.LOCK).exists()  # a killed process cleans nothing up
+    state = torch.load(loading.resolve_path(out / "checkpoint") / "train_state.pt", weights_only=False)
+    assert state["train_config"]["seed"] == won
+    assert train.main(["--resume", str(out), "--max-steps", str(state["step"] + 1)]) == 0
+    assert not (out / train.LOCK).exists()
 
 
 def test_stale_toy_cache_is_refused(tmp_path, monkeypatch):
@@ -681,10 +759,11 @@ def test_vision_from_reads_stage_zeros_tower_instead_of_training_it(toy, tmp_pat
     run(toy, tmp_path / "a", "--max-steps", "1")
     tower = tmp_path / "a" / train.VISION_TOWER
     saved = loading.load_tensors(tower)
-    run(toy, tmp_path / "b", "--max-steps", "1", "--vision-from", str(tower), "--vision-steps", "0")
-    b = weights(tmp_path / "b" / "checkpoint")
-    assert saved and all(torch.equal(b[f"towers.{k}"], v) for k, v in saved.items())  # frozen, as --tiny keeps it
-    assert not (tmp_path / "b" / train.VISION_TOWER).exists()
+    for given, out in ((tower, tmp_path / "b"), (tmp_path / "a", tmp_path / "b2")):  # the file, or the run's directory
+        run(toy, out, "--max-steps", "1", "--vision-from", str(given), "--vision-steps", "0")
+        b = weights(out / "checkpoint")
+        assert saved and all(torch.equal(b[f"towers.{k}"], v) for k, v in saved.items())  # frozen, as --tiny keeps it
+        assert not (out / train.VISION_TOWER).exists()
     wrong = dict(saved)
     wrong[next(iter(wrong))] = torch.zeros(3)
     loading.save_tensors(wrong, tmp_path / "wrong.safetensors")
