@@ -32,12 +32,12 @@ H W image size, S model image size.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import re
 import sys
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import h5py
@@ -165,19 +165,252 @@ def rotate_180(img: np.ndarray) -> np.ndarray:  # (H, W, 3) -> (H, W, 3)
     return np.ascontiguousarray(img[::-1, ::-1])
 
 
-def jpeg_lanczos_resize(img: np.ndarray, size: int, quality: int = JPEG_QUALITY) -> np.ndarray:  # -> (S, S, 3)
-    """OpenVLA's resize_image: a JPEG round trip (the RLDS training images were JPEG-encoded), then a
-    lanczos3 antialiased resize to the model's input size. Departure: PIL instead of TensorFlow (not a
-    dependency here). PIL's LANCZOS is the same 3-lobe filter with its support widened when downscaling
-    (TF's antialias=True), but the two are not bit-identical (their JPEG codecs and kernels differ)."""
-    from PIL import Image
+# OpenVLA's resize_image (experiments/robot/libero/libero_utils.py) runs TensorFlow on every camera frame:
+#
+#   tf.image.encode_jpeg(img)                  quality 95, 4:2:0 chroma (its defaults), libjpeg-turbo
+#   tf.io.decode_image(..., dtype=tf.uint8)    libjpeg-turbo with the *fast* integer IDCT and fancy upsampling
+#   tf.image.resize(..., "lanczos3", antialias=True)    scale_and_translate_op.cc, float32
+#   tf.cast(tf.clip_by_value(tf.round(img), 0, 255), tf.uint8)
+#
+# TensorFlow is no dependency here, so both steps are written out in numpy as its C code computes them, bit for
+# bit (tests/test_data.py checks against TensorFlow itself). The JPEG round trip needs no codec: entropy coding
+# is lossless, so the image that comes back is fixed by the quantised DCT coefficients, and those follow from
+# libjpeg-turbo's integer arithmetic, copied here. PIL cannot stand in: its encoder writes the same coefficients,
+# but its decoder always uses the accurate IDCT (JDCT_ISLOW), where decode_image asks for JDCT_IFAST.
 
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(img)).save(buf, format="JPEG", quality=quality)
-    out = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
-    if out.size != (size, size):
-        out = out.resize((size, size), Image.LANCZOS)
-    return np.asarray(out, dtype=np.uint8)
+JPEG_LUMA_QUANT = np.array([  # ITU-T T.81 Annex K.1, natural order (libjpeg jcparam.c std_luminance_quant_tbl)
+    16, 11, 10, 16, 24, 40, 51, 61, 12, 12, 14, 19, 26, 58, 60, 55, 14, 13, 16, 24, 40, 57, 69, 56,
+    14, 17, 22, 29, 51, 87, 80, 62, 18, 22, 37, 56, 68, 109, 103, 77, 24, 35, 55, 64, 81, 104, 113, 92,
+    49, 64, 78, 87, 103, 121, 120, 101, 72, 92, 95, 98, 112, 100, 103, 99]).reshape(8, 8)
+JPEG_CHROMA_QUANT = np.full((8, 8), 99)  # Annex K.2 (std_chrominance_quant_tbl): 99 outside the top-left corner
+JPEG_CHROMA_QUANT[:4, :4] = [[17, 18, 24, 47], [18, 21, 26, 66], [24, 26, 56, 99], [47, 66, 99, 99]]
+IFAST_AAN_SCALES = np.array([  # jddctmgr.c aanscales: cos(k pi / 16) sqrt(2) products, scaled by 2^14
+    16384, 22725, 21407, 19266, 16384, 12873, 8867, 4520, 22725, 31521, 29692, 26722, 22725, 17855, 12299, 6270,
+    21407, 29692, 27969, 25172, 21407, 16819, 11585, 5906, 19266, 26722, 25172, 22654, 19266, 15137, 10426, 5315,
+    16384, 22725, 21407, 19266, 16384, 12873, 8867, 4520, 12873, 17855, 16819, 15137, 12873, 10114, 6967, 3552,
+    8867, 12299, 11585, 10426, 8867, 6967, 4799, 2446, 4520, 6270, 5906, 5315, 4520, 3552, 2446, 1247]).reshape(8, 8)
+YCC_BITS = 16  # jccolor.c / jdcolor.c SCALEBITS: colour conversion in 16.16 fixed point
+
+
+def _fix(x: float, bits: int) -> int:  # libjpeg's FIX(x): x in fixed point, rounded
+    return int(x * (1 << bits) + 0.5)
+
+
+def _descale(x: np.ndarray, n: int) -> np.ndarray:  # jdct.h DESCALE: divide by 2^n, rounding half up
+    return (x + (1 << (n - 1))) >> n
+
+
+def jpeg_quant_table(base: np.ndarray, quality: int) -> np.ndarray:  # (8, 8) -> (8, 8) quantiser steps
+    """jcparam.c: jpeg_quality_scaling, then jpeg_add_quant_table with force_baseline (steps in 1..255)."""
+    scale = 5000 // quality if quality < 50 else 200 - 2 * quality
+    return np.clip((base * scale + 50) // 100, 1, 255)
+
+
+def _fdct_islow_1d(d: list, last: bool) -> list:  # 8 arrays -> 8 arrays: one pass of jfdctint.c
+    CONST_BITS, PASS1_BITS = 13, 2
+    n = CONST_BITS + PASS1_BITS if last else CONST_BITS - PASS1_BITS
+    t0, t7, t1, t6 = d[0] + d[7], d[0] - d[7], d[1] + d[6], d[1] - d[6]
+    t2, t5, t3, t4 = d[2] + d[5], d[2] - d[5], d[3] + d[4], d[3] - d[4]
+    t10, t13, t11, t12 = t0 + t3, t0 - t3, t1 + t2, t1 - t2
+    o = [None] * 8
+    if last:
+        o[0], o[4] = _descale(t10 + t11, PASS1_BITS), _descale(t10 - t11, PASS1_BITS)
+    else:
+        o[0], o[4] = (t10 + t11) << PASS1_BITS, (t10 - t11) << PASS1_BITS
+    z1 = (t12 + t13) * 4433  # FIX_0_541196100
+    o[2], o[6] = _descale(z1 + t13 * 6270, n), _descale(z1 - t12 * 15137, n)
+    z1, z2, z3, z4 = t4 + t7, t5 + t6, t4 + t6, t5 + t7
+    z5 = (z3 + z4) * 9633  # FIX_1_175875602
+    t4, t5, t6, t7 = t4 * 2446, t5 * 16819, t6 * 25172, t7 * 12299
+    z1, z2, z3, z4 = z1 * -7373, z2 * -20995, z3 * -16069 + z5, z4 * -3196 + z5
+    o[7], o[5] = _descale(t4 + z1 + z3, n), _descale(t5 + z2 + z4, n)
+    o[3], o[1] = _descale(t6 + z2 + z3, n), _descale(t7 + z1 + z4, n)
+    return o
+
+
+def _idct_ifast_1d(d: list) -> list:  # 8 int16 arrays -> 8 int16 arrays: one pass of the fast integer IDCT
+    """jidctfst.c's AA&N butterfly as libjpeg-turbo's x86-64 code (simd/x86_64/jidctfst-sse2.asm) runs it:
+    16-bit lanes that wrap around, and each product by c / 256 as pmulhw((v << 2), c << 6), i.e. floor(v c / 256)
+    (jidctfst.c's MULTIPLY drops the fraction too). Only blocks of extreme contrast ever wrap."""
+    def mul(v, c):  # pmulhw: the high half of the 32-bit product
+        return ((v.astype(np.int32) * (c << 6)) >> 16).astype(np.int16)
+    F_1_414, F_1_847, F_1_082, MF_1_613 = 362, 473, 277, -(669 - 256)  # FIX(x) with 8 fraction bits
+    t10, t11, t13 = d[0] + d[4], d[0] - d[4], d[2] + d[6]
+    t12 = mul((d[2] - d[6]) << 2, F_1_414) - t13
+    t0, t3, t1, t2 = t10 + t13, t10 - t13, t11 + t12, t11 - t12
+    z13, z10, z11, z12 = d[5] + d[3], d[5] - d[3], d[1] + d[7], d[1] - d[7]
+    t7, t11 = z11 + z13, mul((z11 - z13) << 2, F_1_414)
+    z5 = mul((z10 << 2) + (z12 << 2), F_1_847)
+    t10 = mul(z12 << 2, F_1_082) - z5
+    t12 = mul(z10 << 2, MF_1_613) - z10 + z5  # -2.613 z10 + z5, split so the constant fits 16 bits
+    t6 = t12 - t7
+    t5 = t11 - t6
+    t4 = t10 + t5
+    return [t0 + t7, t1 + t6, t2 + t5, t3 - t4, t3 + t4, t2 - t5, t1 - t6, t0 - t7]
+
+
+def _jpeg_code_blocks(samples: np.ndarray, q: np.ndarray) -> np.ndarray:  # (8, 8, N) uint8-range -> (8, 8, N)
+    """Encode then decode 8 x 8 blocks (axes: row, column, block), as libjpeg-turbo does: accurate integer FDCT
+    (jfdctint.c), quantisation by reciprocal multiplication (jcdctmgr.c compute_reciprocal / quantize), then
+    dequantisation with the AA&N-scaled table and the fast integer IDCT (jddctmgr.c, jidctfst.c)."""
+    x = samples.astype(np.int32) - 128  # convsamp: centred on CENTERJSAMPLE
+    x = np.stack(_fdct_islow_1d([x[:, k] for k in range(8)], last=False), axis=1)  # rows
+    ws = np.stack(_fdct_islow_1d([x[k] for k in range(8)], last=True), axis=0)  # columns; DCT x 8
+    # quantize: round(|ws| / (8 q)) with ties away from zero, computed as ((|ws| + c) * recip) >> r
+    divisor = (q * 8).astype(np.int64)
+    r = 16 + np.frexp(divisor)[1] - 1  # sizeof(DCTELEM) * 8 + flss(divisor) - 1; DCTELEM is 16-bit with SIMD
+    recip, rem = np.divmod(np.int64(1) << r, divisor)
+    c = divisor // 2
+    power_of_two = rem == 0
+    recip, r = np.where(power_of_two, recip >> 1, recip), np.where(power_of_two, r - 1, r)
+    c = np.where(~power_of_two & (rem <= divisor // 2), c + 1, c)
+    recip = np.where(~power_of_two & (rem > divisor // 2), recip + 1, recip)
+    coef = np.sign(ws) * (((np.abs(ws).astype(np.int64) + c[..., None]) * recip[..., None]) >> r[..., None])
+    # decode: coef x (q x aanscale / 2^12), columns then rows, then / 2^5 (PASS1_BITS + 3), + 128, clamped
+    mult = _descale(q * IFAST_AAN_SCALES, 14 - 2)  # CONST_BITS - IFAST_SCALE_BITS
+    x = (coef * mult[..., None]).astype(np.int16)  # pmullw: the low 16 bits
+    x = np.stack(_idct_ifast_1d([x[k] for k in range(8)]), axis=0)  # columns
+    x = np.stack(_idct_ifast_1d([x[:, k] for k in range(8)]), axis=1)  # rows
+    return np.clip(x >> 5, -128, 127).astype(np.int32) + 128  # PASS1_BITS + 3; packsswb saturates, + 128
+
+
+def _jpeg_code_plane(plane: np.ndarray, q: np.ndarray) -> np.ndarray:  # (h, w), both multiples of 8 -> (h, w)
+    h, w = plane.shape
+    blocks = plane.reshape(h // 8, 8, w // 8, 8).transpose(1, 3, 0, 2).reshape(8, 8, -1)
+    out = _jpeg_code_blocks(blocks, q)
+    return out.reshape(8, 8, h // 8, w // 8).transpose(2, 0, 3, 1).reshape(h, w)
+
+
+def jpeg_round_trip(img: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:  # (H, W, 3) -> (H, W, 3) uint8
+    """tf.io.decode_image(tf.image.encode_jpeg(img, quality), dtype=tf.uint8): baseline JPEG, YCbCr 4:2:0.
+
+    Encoder (jccolor.c, jcsample.c, jcprepct.c): RGB -> YCbCr in fixed point; chroma averaged over 2 x 2 with
+    the alternating bias 1, 2; every plane padded by repeating its last row and column to whole blocks.
+    Decoder (jdsample.c h2v2_fancy_upsample, jdcolor.c): chroma back to full size with the 9/16, 3/16, 3/16,
+    1/16 triangle filter (rounding bias 8 and 7), edges repeated; YCbCr -> RGB in fixed point, clamped."""
+    H, W, _ = img.shape
+    ceil = lambda a, b: -(-a // b)
+    r, g, b = (img[..., k].astype(np.int32) for k in range(3))
+    half, centre = 1 << (YCC_BITS - 1), 128 << YCC_BITS
+    f = lambda x: _fix(x, YCC_BITS)
+    y = (f(0.299) * r + f(0.587) * g + f(0.114) * b + half) >> YCC_BITS
+    cb = (-f(0.16874) * r - f(0.33126) * g + f(0.5) * b + centre + half - 1) >> YCC_BITS
+    cr = (f(0.5) * r - f(0.41869) * g - f(0.08131) * b + centre + half - 1) >> YCC_BITS
+
+    y = _jpeg_code_plane(np.pad(y, ((0, ceil(H, 8) * 8 - H), (0, ceil(W, 8) * 8 - W)), mode="edge"),
+                         jpeg_quant_table(JPEG_LUMA_QUANT, quality))[:H, :W]
+    h2, w2 = ceil(H, 2), ceil(W, 2)  # the chroma planes' real size
+    cw = ceil(W, 16) * 8  # chroma columns coded: whole blocks of the 16-pixel MCU
+    bias = np.tile([1, 2], cw // 2)
+    q = jpeg_quant_table(JPEG_CHROMA_QUANT, quality)
+    chroma = []
+    for c in (cb, cr):
+        c = np.pad(c, ((0, 2 * h2 - H), (0, 2 * cw - W)), mode="edge")
+        c = (c[0::2, 0::2] + c[0::2, 1::2] + c[1::2, 0::2] + c[1::2, 1::2] + bias) >> 2
+        c = _jpeg_code_plane(np.pad(c, ((0, ceil(H, 16) * 8 - h2), (0, 0)), mode="edge"), q)[:h2, :w2]
+        if w2 > 2:  # h2v2_fancy_upsample: each output pixel 3/4 the nearer, 1/4 the farther sample, per axis
+            e = np.pad(c, 1, mode="edge")
+            cols = np.empty((2 * h2, w2 + 2), np.int32)
+            cols[0::2], cols[1::2] = 3 * e[1:-1] + e[:-2], 3 * e[1:-1] + e[2:]  # the row above, the row below
+            c = np.empty((2 * h2, 2 * w2), np.int32)
+            c[:, 0::2] = (3 * cols[:, 1:-1] + cols[:, :-2] + 8) >> 4
+            c[:, 1::2] = (3 * cols[:, 1:-1] + cols[:, 2:] + 7) >> 4
+        else:  # libjpeg-turbo falls back to plain replication for chroma 2 samples wide or less
+            c = c.repeat(2, axis=0).repeat(2, axis=1)
+        chroma.append(c[:H, :W] - 128)
+    cb, cr = chroma
+    red = y + ((f(1.402) * cr + half) >> YCC_BITS)
+    green = y + ((-f(0.34414) * cb + half - f(0.71414) * cr) >> YCC_BITS)
+    blue = y + ((f(1.772) * cb + half) >> YCC_BITS)
+    return np.clip(np.stack([red, green, blue], axis=-1), 0, 255).astype(np.uint8)
+
+
+# Lanczos-3 as scale_and_translate_op.cc computes it (ComputeSpansCore, GatherRows, GatherColumns): output pixel
+# x samples the input at (x + 0.5) / scale, the kernel is widened by 1 / scale when shrinking (antialias), the
+# weights are normalised to sum 1; rows first, then columns, every product and sum rounded to float32.
+LANCZOS_RADIUS = np.float32(3.0)  # sampling_kernels.h CreateLanczos3Kernel
+LANCZOS_PI = np.float32(3.14159265359)  # sampling_kernels.h kPI, a float constant
+
+
+@lru_cache(maxsize=1)
+def _c_sinf():
+    """The C library's sinf, which the kernel's std::sin(float) calls. Its result is not always the correctly
+    rounded one (see docs/design.md), and one ulp in one weight moves every normalised weight of its row."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        sinf = ctypes.CDLL(ctypes.util.find_library("m")).sinf
+    except (OSError, AttributeError, TypeError):
+        return None  # no C library to load: sin in float64, rounded to float32
+    sinf.restype, sinf.argtypes = ctypes.c_float, [ctypes.c_float]
+    return sinf
+
+
+def _sinf(x: np.ndarray) -> np.ndarray:  # float32 -> float32
+    sinf = _c_sinf()
+    if sinf is None:
+        return np.sin(x.astype(np.float64)).astype(np.float32)
+    return np.array([sinf(v) for v in x.ravel().tolist()], np.float32).reshape(x.shape)
+
+
+def lanczos3_kernel(x: np.ndarray) -> np.ndarray:  # float32 -> float32, sampling_kernels.h LanczosKernelFunc
+    """3 sin(pi x) sin(pi x / 3) / (pi x)^2 for |x| <= 3, 1 near 0, else 0; float32 operation by operation."""
+    x = np.abs(x.astype(np.float32))
+    px = LANCZOS_PI * x
+    num = (LANCZOS_RADIUS * _sinf(px)) * _sinf(px / LANCZOS_RADIUS)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = num / ((LANCZOS_PI * LANCZOS_PI) * x * x)
+    v = np.where(x.astype(np.float64) <= 1e-3, np.float32(1.0), v)  # C compares in double
+    return np.where(x > LANCZOS_RADIUS, np.float32(0.0), v).astype(np.float32)
+
+
+@lru_cache(maxsize=None)
+def lanczos3_spans(in_size: int, out_size: int) -> tuple:  # -> starts (out,) int, weights (out, span) float32
+    """ComputeSpansCore with translate 0 and antialias: the first input index and the normalised weights of each
+    output index (zero-padded to the longest span). With translate 0 every sample falls inside the input and no
+    weight sum comes near 0, so the C code's two guards for those cases never act and are left out."""
+    f32 = np.float32
+    scale = f32(out_size) / f32(in_size)  # image_ops_impl.py: float32 sizes divided
+    inv_scale = f32(1.0 / np.float64(scale))  # 1.0 / scale in double, stored as float
+    kernel_scale = max(inv_scale, f32(1.0))  # widen only when shrinking
+    support = LANCZOS_RADIUS * kernel_scale
+    span = min(2 * int(np.ceil(support)) + 1, in_size)
+    sample = (np.arange(out_size).astype(f32) + f32(0.5)) * inv_scale  # pixel centres into input coordinates
+    start = np.clip(np.ceil((sample - support) - f32(0.5)).astype(np.int64), 0, in_size - 1)
+    end = np.clip(np.floor((sample + support) - f32(0.5)).astype(np.int64), 0, in_size - 1) + 1
+    source = start[:, None] + np.arange(span)  # (out, span)
+    pos = (source.astype(f32) + f32(0.5)) - sample[:, None]
+    weights = np.where(source < end[:, None], lanczos3_kernel(pos * (f32(1.0) / kernel_scale)), f32(0.0))
+    total = np.zeros(out_size, f32)
+    for k in range(span):  # summed in order, as the C loop does
+        total = total + weights[:, k]
+    return start, weights * (f32(1.0) / total)[:, None]
+
+
+def lanczos3_resize(img: np.ndarray, size: int) -> np.ndarray:  # (H, W, C) uint8 -> (S, S, C) float32
+    """tf.image.resize(img, (size, size), method="lanczos3", antialias=True), before any rounding."""
+    H, W, _ = img.shape
+    out = img.astype(np.float32)
+    for axis, n in ((0, H), (1, W)):  # GatherRows, then GatherColumns
+        start, weights = lanczos3_spans(n, size)
+        acc = np.float32(0.0)
+        for k in range(weights.shape[1]):  # acc += w * x, tap by tap; a padded tap adds 0 * x = +0
+            taken = np.take(out, np.minimum(start + k, n - 1), axis=axis)
+            acc = acc + weights[:, k].reshape((-1, 1, 1) if axis == 0 else (1, -1, 1)) * taken
+        out = acc
+    return out
+
+
+def jpeg_lanczos_resize(img: np.ndarray, size: int, quality: int = JPEG_QUALITY) -> np.ndarray:  # -> (S, S, 3)
+    """OpenVLA's resize_image: the JPEG round trip (the RLDS training images were JPEG-encoded), the
+    antialiased lanczos3 resize to the model's input size, then round half to even, clip, uint8. Equal to
+    TensorFlow's result bit for bit, also when the frame is already `size` (TensorFlow resamples it anyway)."""
+    if not (isinstance(img, np.ndarray) and img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3):
+        raise DataError(f"camera frame: expected a uint8 (H, W, 3) array, got "
+                        f"{getattr(img, 'dtype', type(img).__name__)} {getattr(img, 'shape', '')}")
+    out = lanczos3_resize(jpeg_round_trip(img, quality), size)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 def libero_frame(rendered: np.ndarray, size: int = LIBERO_IMAGE_SIZE) -> np.ndarray:  # (H, W, 3) -> (S, S, 3)

@@ -49,29 +49,6 @@ def test_rotate_180_is_openvla_flip():
     np.testing.assert_array_equal(out, np.rot90(img, 2))
 
 
-def test_jpeg_lanczos_resize_matches_reference():
-    from PIL import Image
-    import io
-
-    rng = np.random.default_rng(0)
-    yy, xx = np.mgrid[0:256, 0:256]
-    img = np.stack([xx, yy, (xx + yy) // 2], -1).astype(np.uint8)  # R grows to the right, G downwards
-    img = np.clip(img.astype(int) + rng.integers(-20, 21, img.shape), 0, 255).astype(np.uint8)
-    out = data.jpeg_lanczos_resize(img, 64)
-    assert out.shape == (64, 64, 3) and out.dtype == np.uint8
-    # Reference written out: JPEG at quality 95 (tf.image.encode_jpeg's default), decode, lanczos to 64.
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="JPEG", quality=95)
-    ref = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB").resize((64, 64), Image.LANCZOS))
-    np.testing.assert_array_equal(out, ref)
-    # Not just a resize: the JPEG round trip changes pixels of a noisy image.
-    plain = np.asarray(Image.fromarray(img).resize((64, 64), Image.LANCZOS))
-    assert np.abs(out.astype(int) - plain).max() > 0
-    # Orientation kept: a 4 x 4 block mean of the clean gradient, within JPEG + filter error.
-    block = np.stack([xx, yy, (xx + yy) // 2], -1).reshape(64, 4, 64, 4, 3).mean((1, 3))
-    assert np.abs(out - block).mean() < 4.0
-
-
 def test_gripper_to_env_binarises_and_inverts():
     # model convention: 1 = open, 0 = close (OpenVLA robot_utils.py); LIBERO: -1 open, +1 close
     a = np.array([[0.1, -0.2, 0.3, 0.0, 0.05, -0.5, 1.0],
