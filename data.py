@@ -7,7 +7,8 @@ Read top to bottom:
   1. dataset statistics and action normalisation (OpenVLA's BOUNDS_Q99, its gripper convention, the
      no-op rule of its regenerated LIBERO data)
   2. the image pipeline shared by training and evaluation (crop, resize, colour jitter, per-tower
-     normalisation)
+     normalisation), and before it the LIBERO camera frames' JPEG round trip and Lanczos resize, computed as
+     TensorFlow computes them
   3. writing LIBERO-layout HDF5 files, and the toy demos (`make_toy_demos`); the toy world itself
      (tasks, expert, renderer, environment, benchmark) lives in toy_world.py
   4. readers: `LiberoSuite` (official and OpenVLA no_noops HDF5 layouts) and `LeRobotDataset` (GR00T's
@@ -19,12 +20,15 @@ What it leaves out: TFDS/RLDS (OpenVLA's loader; we read the HDF5 files it was b
 demos in the simulator (OpenVLA's no_noops regeneration replays without no-ops and drops failed replays;
 filtering here only drops the transitions), proprioception and wrist images (the model reads one camera).
 
-References: OpenVLA `prismatic/vla/datasets/rlds/utils/data_utils.py` (statistics, BOUNDS_Q99
-normalisation), `prismatic/vla/datasets/rlds/oxe/transforms.py` (LIBERO's gripper), `vla-scripts/finetune.py`
-and `prismatic/vla/datasets/rlds/dataset.py` (augmentation), `experiments/robot/openvla_utils.py` (centre
-crop), `experiments/robot/libero/regenerate_libero_dataset.py` (the no-op rule); LIBERO's HDF5 demos; LeRobot's
-v2 dataset layout (GR00T's auxiliary data); paper sec. 3.2.2 "Data Banks", "Training Protocols" (K = 200,
-b_C = 32); docs/design.md.
+References: OpenVLA `prismatic/vla/datasets/rlds/utils/data_utils.py` (statistics, BOUNDS_Q99 normalisation),
+`prismatic/vla/datasets/rlds/oxe/transforms.py` (LIBERO's gripper), `vla-scripts/finetune.py` and
+`prismatic/vla/datasets/rlds/dataset.py` (augmentation), `experiments/robot/openvla_utils.py` (centre crop),
+`experiments/robot/libero/libero_utils.py` (camera frames),
+`experiments/robot/libero/regenerate_libero_dataset.py` (the no-op rule); TensorFlow's
+`scale_and_translate_op.cc`, `sampling_kernels.h` and `decode_image_op.cc`; libjpeg-turbo's `jccolor.c`,
+`jcsample.c`, `jfdctint.c`, `jcdctmgr.c`, `jddctmgr.c`, `jidctfst.c` (and `simd/x86_64/jidctfst-sse2.asm`),
+`jdsample.c`, `jdcolor.c`; LIBERO's HDF5 demos; LeRobot's v2 dataset layout (GR00T's auxiliary data); paper
+sec. 3.2.2 "Data Banks", "Training Protocols" (K = 200, b_C = 32); docs/design.md.
 
 Shape legend: B batch, N transitions, T steps of one demo, A action dims (7 one arm, 14 two),
 H W image size, S model image size.
