@@ -1,7 +1,7 @@
 """Tests of data.py and toy_world.py: the toy world (expert, initial states, speed, conventions, the
 instruction being necessary), LIBERO HDF5 and LeRobot round trips, no-op filtering, statistics and
-normalisation by hand, the image pipeline, the banks (split, refresh, ranks, resume) and bad input.
-CPU only, no download; the whole file runs in well under a minute."""
+normalisation by hand, the image pipeline, the camera frames against TensorFlow, the banks (split, refresh,
+ranks, resume) and bad input. CPU only, no download; the whole file runs in well under a minute."""
 import json
 import math
 from pathlib import Path
@@ -582,7 +582,7 @@ def test_camera_frames_equal_tensorflow(tf, h, w, size):
         expected = tf.image.resize(decoded, (size, size), method="lanczos3", antialias=True).numpy()
         np.testing.assert_array_equal(data.lanczos3_resize(decoded, size), expected)
         np.testing.assert_array_equal(data.jpeg_lanczos_resize(img, size), openvla_resize_image(tf, img, size))
-    rendered = camera_test_frames(h, w)[1][::-1]  # upside down, as robosuite renders
+    rendered = camera_test_frames(h, w)[1]  # the toy scene as a frame straight from the renderer
     upright = rendered[::-1, ::-1]  # get_libero_image
     np.testing.assert_array_equal(data.libero_frame(rendered, size), openvla_resize_image(tf, upright, size))
 
