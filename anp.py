@@ -33,30 +33,19 @@ import torch.nn.functional as F
 from torch.distributions import Normal, kl_divergence
 
 SIGMA_FLOOR = 0.1  # ANP reference: sigma = 0.1 + 0.9 * squash(.) for both q(z|s) and p(y|...)
-Y_WIDTH = 14  # the widest action in MetaVLA's context bank (bimanual, 2 x 7-DoF)
+Y_WIDTH = 14  # the widest action in MetaVLA's context bank (bimanual, 2 x 7-DoF): MAR's y_dim, data.py's padding
 
 # ----------------------------------------------------------------------------------------------------
 # Leaf pieces: MLP, masked mean, multi-head attention block over sets
 
 
-class MLP(nn.Module):
-    """n_layers Linear layers with ReLU between them, none after the last (the reference's batch_mlp).
-
-    The layers are named 0, 2, 4, ..., as in an nn.Sequential with the ReLU modules between them, so checkpoints
-    keep their keys; F.relu in place of those modules spares a module call per ReLU, two in MAR's per-action
-    query (docs/benchmarks.md)."""
+class MLP(nn.Sequential):
+    """n_layers Linear layers with ReLU between them, none after the last (the reference's batch_mlp)."""
 
     def __init__(self, d_in, d_hidden, d_out, n_layers):
-        super().__init__()
         dims = [d_in] + [d_hidden] * (n_layers - 1) + [d_out]
-        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
-            self.add_module(str(2 * i), nn.Linear(a, b))
-
-    def forward(self, x):
-        *hidden, last = self._modules.values()
-        for layer in hidden:
-            x = F.relu(layer(x))
-        return last(x)
+        layers = [layer for a, b in zip(dims[:-1], dims[1:]) for layer in (nn.Linear(a, b), nn.ReLU())]
+        super().__init__(*layers[:-1])  # Linear, ReLU, ..., Linear: the keys 0, 2, 4, ... of the Linear layers
 
 
 def masked_mean(h, set_mask):
@@ -86,9 +75,7 @@ class AttentionBlock(nn.Module):
         self.proj = MLP(dim, dim, dim, 2)
 
     def forward(self, query, key, value, key_mask=None):
-        # q before k and v: self-attention feeds one tensor to all three, and autograd sums their gradients in
-        # the order of this graph (another order rounds differently)
-        q = self._heads(self.q_proj(query))
+        q = self._heads(self.q_proj(query))  # q, then k, v (nn.MultiheadAttention's order): the gradients sum in it
         return self._attention(query, q, *self.project_kv(key, value), key_mask)
 
     def attend(self, query, k, v, key_mask=None):
@@ -192,40 +179,23 @@ class LatentPath(nn.Module):
 # MAR returns m = [r_T ; z] (or r_T alone, the paper's default); the VLA's LM head is the decoder
 # p(y_T | x_T, r_T, z). The batch is one target set with one z, so eq. (2) has one KL for the whole batch,
 # summed over dz; MetaVLA.forward weighs it against the batch's summed log-likelihood (both per target token).
-#
-# S context sets share the pairs' actions y_C: S = 1 when MAR reads once per sample, S = the decoded positions
-# when it reads at each of them (MetaVLA's "per-position" reading): set j pairs each context frame's hidden state
-# at its j-th decoded position with its action, and the target's query at position j reads set j only. Each set
-# is an ANP of its own (its memory, its latent, its KL).
+# The paths take a batch of sets (the ANP's curves): MAR gives them one, its context set as C[None] and its B
+# queries as the one target set x_T[None].
 
 
 @dataclass
 class MARMemory:
-    """Everything that depends only on the context: S sets of Nc pairs. The VLA caches it at inference, so that a
-    query costs g(x_T), one attention over projected keys and values, and the block's output layers."""
+    """Everything that depends only on the context. The VLA caches it at inference, so that a query costs g(x_T),
+    one attention over projected keys and values, and the block's output layers. Its leading axis counts the
+    context sets: one for MAR (PerPositionMAR: one per decoded position)."""
 
-    k: torch.Tensor | None  # (S, nh, Nc, hs) cross-attention keys: k_proj(g(x_C)), per head; None for the NP
-    v: torch.Tensor  # (S, nh, Nc, hs) its values: v_proj(r_C), r_C the self-attended context reps; the NP: its
-    # r_T = mean_i r_Ci, (S, 1, C), the same for every target
-    set_mask: torch.Tensor  # (S, Nc) bool, True = a real context pair
-    prior_mu: torch.Tensor | None = None  # (S, dz) mean of q(z | s̄_C); stochastic path only
-    prior_sigma: torch.Tensor | None = None  # (S, dz)
-
-    @property
-    def key_mask(self) -> torch.Tensor | None:
-        """The attention's mask: None when every pair is real, which spares the attention its masking ops (the
-        same numbers: a mask of all True adds 0 to every score)."""
-        return None if self.all_real else self.set_mask
-
-    def __post_init__(self):
-        self.all_real = bool(self.set_mask.all())
-
-    def at(self, j: int) -> MARMemory:
-        """Set j alone (S = 1): the memory one decoded position reads."""
-        pick = slice(j, j + 1)
-        return MARMemory(None if self.k is None else self.k[pick], self.v[pick], self.set_mask[pick],
-                         None if self.prior_mu is None else self.prior_mu[pick],
-                         None if self.prior_sigma is None else self.prior_sigma[pick])
+    k: torch.Tensor | None  # (1, nh, Nc, hs) cross-attention keys: k_proj(g(x_C)), per head; None for the NP
+    v: torch.Tensor  # (1, nh, Nc, hs) its values: v_proj(r_C), r_C the self-attended context reps; the NP: its
+    # r_T = mean_i r_Ci, (1, 1, C), the same for every target
+    set_mask: torch.Tensor | None  # (1, Nc) bool, True = a real context pair; None: every pair is real, and the
+    # attention takes no mask (the same numbers, sooner; docs/benchmarks.md)
+    prior_mu: torch.Tensor | None = None  # (1, dz) mean of q(z | s̄_C); stochastic path only
+    prior_sigma: torch.Tensor | None = None  # (1, dz)
 
 
 class MAR(nn.Module):
@@ -247,35 +217,37 @@ class MAR(nn.Module):
         self.out_dim = hidden + latent_dim if stochastic else hidden  # m = [r_T ; z] or r_T
 
     def _pairs(self, x, y, y_mask):
-        """x (S, N, x_dim), y (N, y_dim), y_mask (N, y_dim) bool -> (S, N, pair_dim): each set's x with the
-        same actions.
+        """x (..., N, x_dim), y (N, y_dim), y_mask (N, y_dim) bool -> [x ; y * y_mask ; y_mask] (..., N, pair_dim).
 
         Our choice for mixing 7-DoF and 14-DoF actions in one memory: y is embedded as
         [y * y_mask ; y_mask], so a padded dim is told apart from a real zero and its value is unused.
         """
-        S, N = x.shape[:2]
-        if x.shape[2:] != (self.x_dim,) or y.shape != (N, self.y_dim):
+        N = x.shape[-2]
+        if x.shape[-1] != self.x_dim or y.shape != (N, self.y_dim):
             raise ValueError(f"MAR expects x ({N}, {self.x_dim}) and y ({N}, {self.y_dim}), "
-                             f"got x {tuple(x.shape[1:])}, y {tuple(y.shape)}")
+                             f"got x {tuple(x.shape[-2:])}, y {tuple(y.shape)}")
         if y_mask is None:
             y_mask = torch.ones_like(y, dtype=torch.bool)
         if y_mask.shape != y.shape or y_mask.dtype != torch.bool:
             raise ValueError(f"y_mask must be bool {tuple(y.shape)}, got {y_mask.dtype} {tuple(y_mask.shape)}")
         y = torch.where(y_mask, y, 0)  # where, not *, so NaN/garbage in padded dims cannot leak
-        y_part = torch.cat([y, y_mask.to(x.dtype)], dim=-1).expand(S, -1, -1)  # (S, N, 2 y_dim)
-        return torch.cat([x, y_part], dim=-1)  # (S, N, pair_dim)
+        y_part = torch.cat([y, y_mask.to(x.dtype)], dim=-1).expand(*x.shape[:-1], -1)  # (..., N, 2 y_dim)
+        return torch.cat([x, y_part], dim=-1)  # (..., N, pair_dim)
 
     def encode_context(self, x_C, y_C, y_mask, set_mask=None):
-        """x_C (Nc, x_dim), or (S, Nc, x_dim) for S sets; y_C (Nc, y_dim), y_mask (Nc, y_dim) bool; set_mask
-        (Nc,) or (S, Nc) bool -> MARMemory.
+        """x_C (Nc, x_dim), y_C (Nc, y_dim), y_mask (Nc, y_dim) bool, set_mask (Nc,) bool -> MARMemory.
 
         Runs with autograd as called, so MAR's weights learn through the context encoding.
         """
-        x_C = x_C if x_C.dim() == 3 else x_C.unsqueeze(0)  # (S, Nc, x_dim)
-        S, Nc = x_C.shape[:2]
+        if x_C.dim() != 2:
+            raise ValueError(f"MAR expects x_C (Nc, {self.x_dim}), got {tuple(x_C.shape)}")
         if set_mask is None:
-            set_mask = torch.ones(S, Nc, dtype=torch.bool, device=x_C.device)
-        set_mask = set_mask if set_mask.dim() == 2 else set_mask.unsqueeze(0)  # (S, Nc)
+            set_mask = torch.ones(len(x_C), dtype=torch.bool, device=x_C.device)
+        return self._memory(x_C[None], y_C, y_mask, set_mask[None])  # one context set
+
+    def _memory(self, x_C, y_C, y_mask, set_mask):
+        """S context sets of the same pairs' actions: x_C (S, Nc, x_dim), set_mask (S, Nc) -> MARMemory."""
+        S, Nc = x_C.shape[:2]
         if set_mask.shape != (S, Nc) or set_mask.dtype != torch.bool or not set_mask.any(1).all():
             raise ValueError(f"set_mask must be bool ({Nc},) with at least one True per set, "
                              f"got {set_mask.dtype} {tuple(set_mask.shape)}, {set_mask.sum(-1).tolist()} True")
@@ -289,56 +261,104 @@ class MAR(nn.Module):
             k, v = (t.contiguous() for t in self.deterministic.cross_attn.project_kv(k_C, r_C))
         else:  # the NP: one r_T per set, whatever the query
             k, v = None, masked_mean(r_C, set_mask)[:, None]  # v (S, 1, C)
+        key_mask = None if bool(set_mask.all()) else set_mask
         if self.latent is None:
-            return MARMemory(k, v, set_mask)
+            return MARMemory(k, v, key_mask)
         prior = self.latent(pairs_C, set_mask)  # q(z | s̄_C)
-        return MARMemory(k, v, set_mask, prior.mean, prior.stddev)
+        return MARMemory(k, v, key_mask, prior.mean, prior.stddev)
 
     def forward(self, x_T, memory, y_T=None, y_T_mask=None):
-        """x_T (B, x_dim) with a memory of one set -> (m (B, out_dim), kl scalar or None); or x_T (B, S, x_dim),
-        query j reading set j -> m (B, S, out_dim).
+        """x_T (B, x_dim), B target queries reading one context set -> (m (B, out_dim), kl scalar or None).
 
-        Training with the stochastic path and y_T given: per set, the posterior q(z | s̄_T) from the batch's
-        own (x_T, y_T) pairs, one z shared by the batch (one context set, one prior; the paper's s̄_T is a
-        mean over all target reps), and kl = KL(q(z|s̄_T) || q(z|s̄_C)) summed over dz and the sets, each set's
-        one KL. The ANP's targets include its contexts; here the batch and the context bank are disjoint, so s̄_T
-        uses the batch. Otherwise (eval, or no y_T) z = prior mean and kl = None.
+        Training with the stochastic path and y_T given: the posterior q(z | s̄_T) from the batch's own (x_T,
+        y_T) pairs, one z shared by the batch (one context set, one prior; the paper's s̄_T is a mean over all
+        target reps), and kl = KL(q(z|s̄_T) || q(z|s̄_C)) summed over dz. The ANP's targets include its contexts;
+        here the batch and the context bank are disjoint, so s̄_T uses the batch. Otherwise (eval, or no y_T)
+        z = prior mean and kl = None.
         """
-        one = x_T.dim() == 2
-        S = memory.v.shape[0]
-        if x_T.shape[1:] != ((self.x_dim,) if one and S == 1 else (S, self.x_dim)):
-            raise ValueError(f"MAR expects x_T (B, {self.x_dim}) or (B, S, {self.x_dim}) with S = {S} context "
-                             f"sets, got {tuple(x_T.shape)}")
+        if x_T.dim() != 2 or x_T.shape[1] != self.x_dim or memory.v.shape[0] != 1:
+            raise ValueError(f"MAR expects x_T (B, {self.x_dim}) and a memory of one context set, got x_T "
+                             f"{tuple(x_T.shape)} and {memory.v.shape[0]} sets")
         B = x_T.shape[0]
-        queries = x_T[None] if one else x_T.transpose(0, 1)  # (S, B, x_dim): set j's queries
+        x_T = x_T[None]  # (1, B, x_dim): the batch's queries, one target set
         if memory.k is None:  # the NP's mean, the same for every query
-            r_T = memory.v.expand(-1, B, -1)  # (S, B, C)
+            r_T = memory.v.expand(-1, B, -1)  # (1, B, C)
         else:
-            r_T = self.deterministic.query_projected(queries, memory.k, memory.v, memory.key_mask)  # (S, B, C)
+            r_T = self.deterministic.query_projected(x_T, memory.k, memory.v, memory.set_mask)  # (1, B, C)
         if self.latent is None:
-            m, kl = r_T, None
+            return r_T[0], None  # m = r_T
+        if self.training and y_T is not None:
+            posterior = self.latent(self._pairs(x_T, y_T, y_T_mask))  # q(z | s̄_T), batch shape (1, dz)
+            z = posterior.rsample()  # (1, dz), reparameterised
+            kl = kl_divergence(posterior, Normal(memory.prior_mu, memory.prior_sigma)).sum()
         else:
-            if self.training and y_T is not None:
-                posterior = self.latent(self._pairs(queries, y_T, y_T_mask))  # q(z | s̄_T), batch shape (S, dz)
-                prior = Normal(memory.prior_mu, memory.prior_sigma)
-                z = posterior.rsample()  # (S, dz), reparameterised
-                kl = kl_divergence(posterior, prior).sum()
-            else:
-                z, kl = memory.prior_mu, None  # never the target-informed posterior at eval (label leak)
-            m = torch.cat([r_T, z[:, None].expand(-1, B, -1)], dim=-1)  # m = [r_T ; z]  (S, B, C + dz)
-        return (m[0] if one else m.transpose(0, 1)), kl  # (B, out_dim) or (B, S, out_dim)
+            z, kl = memory.prior_mu, None  # never the target-informed posterior at eval (label leak)
+        m = torch.cat([r_T, z[:, None].expand(-1, B, -1)], dim=-1)  # m = [r_T ; z]  (1, B, C + dz)
+        return m[0], kl
 
     @torch.no_grad()
     def attention(self, x_T, memory):
         """What each query reads: the cross-attention's weights over the context pairs, averaged over heads.
-        x_T as in `forward` -> (B, Nc), or (B, S, Nc)."""
+        x_T (B, x_dim) -> (B, Nc)."""
         if memory.k is None:
             raise ValueError("MAR.attention: an NP (attentive=False) has no attention to look at")
-        one = x_T.dim() == 2
-        queries = x_T[None] if one else x_T.transpose(0, 1)  # (S, B, x_dim), as in `forward`
-        w = self.deterministic.cross_attn.weights(self.deterministic.key_query_mlp(queries), memory.k,
-                                                  memory.set_mask).mean(1)  # (S, B, Nc)
-        return w[0] if one else w.transpose(0, 1)
+        queries = self.deterministic.key_query_mlp(x_T[None])  # (1, B, C), as in `forward`
+        return self.deterministic.cross_attn.weights(queries, memory.k, memory.set_mask).mean(1)[0]  # (B, Nc)
+
+
+class PerPositionMAR(MAR):
+    """MAR read at each of S decoded positions (MetaVLA's "per-position" reading, docs/design.md, "MAR's reading"):
+    S context sets that share the pairs' actions y_C, set j pairing each context frame's hidden state at its j-th
+    decoded position with its action, and the target's query at position j reading set j only. Each set is an ANP
+    of its own (its memory, its latent, its KL, the KLs summed); the weights are MAR's, one module for all sets."""
+
+    def encode_context(self, x_C, y_C, y_mask, set_mask=None):
+        """x_C (S, Nc, x_dim), y_C (Nc, y_dim), y_mask (Nc, y_dim) bool, set_mask (S, Nc) bool -> MARMemory of S
+        sets."""
+        if x_C.dim() != 3:
+            raise ValueError(f"PerPositionMAR expects x_C (S, Nc, {self.x_dim}), got {tuple(x_C.shape)}")
+        if set_mask is None:
+            set_mask = torch.ones(x_C.shape[:2], dtype=torch.bool, device=x_C.device)
+        return self._memory(x_C, y_C, y_mask, set_mask)
+
+    def forward(self, x_T, memory, y_T=None, y_T_mask=None):
+        """x_T (B, S, x_dim), query j reading set j -> (m (B, S, out_dim), kl summed over the sets or None)."""
+        S = memory.v.shape[0]
+        if x_T.dim() != 3 or x_T.shape[1:] != (S, self.x_dim):
+            raise ValueError(f"PerPositionMAR expects x_T (B, {S}, {self.x_dim}) for {S} context sets, got "
+                             f"{tuple(x_T.shape)}")
+        B = x_T.shape[0]
+        x_T = x_T.transpose(0, 1)  # (S, B, x_dim): set j's queries
+        if memory.k is None:  # the NP's mean, the same for every query of a set
+            r_T = memory.v.expand(-1, B, -1)  # (S, B, C)
+        else:
+            r_T = self.deterministic.query_projected(x_T, memory.k, memory.v, memory.set_mask)  # (S, B, C)
+        if self.latent is None:
+            return r_T.transpose(0, 1), None
+        if self.training and y_T is not None:
+            posterior = self.latent(self._pairs(x_T, y_T, y_T_mask))  # q(z | s̄_T) per set, batch shape (S, dz)
+            z = posterior.rsample()  # (S, dz)
+            kl = kl_divergence(posterior, Normal(memory.prior_mu, memory.prior_sigma)).sum()  # the sets' KLs summed
+        else:
+            z, kl = memory.prior_mu, None
+        m = torch.cat([r_T, z[:, None].expand(-1, B, -1)], dim=-1)  # (S, B, C + dz)
+        return m.transpose(0, 1), kl
+
+    def at_position(self, x_T, memory, j: int):
+        """Decoded position j alone, as predict_action reads it one token at a time: x_T (B, x_dim) reading set j,
+        as MAR reads its one set -> m (B, out_dim) (eval: z is the prior's mean)."""
+        pick = slice(j, j + 1)
+        one = MARMemory(*(None if t is None else t[pick] for t in (memory.k, memory.v, memory.set_mask,
+                                                                    memory.prior_mu, memory.prior_sigma)))
+        return MAR.forward(self, x_T, one)[0]
+
+    @torch.no_grad()
+    def attention(self, x_T, memory):
+        """MAR.attention at each position: x_T (B, S, x_dim) -> (B, S, Nc)."""
+        if memory.k is None:
+            raise ValueError("MAR.attention: an NP (attentive=False) has no attention to look at")
+        queries = self.deterministic.key_query_mlp(x_T.transpose(0, 1))  # (S, B, C)
+        return self.deterministic.cross_attn.weights(queries, memory.k, memory.set_mask).mean(1).transpose(0, 1)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -51,6 +51,7 @@ import torch.nn.functional as F
 
 import loading
 import toy_world
+from anp import Y_WIDTH
 
 __all__ = [  # the public API (the toy world's names live in toy_world)
     "DataError", "GRIPPER_DIMS", "compute_statistics", "normalize_actions", "unnormalize_actions", "gripper_to_model",
@@ -1001,8 +1002,8 @@ class LeRobotDataset(EpisodeDataset):
 # ----------------------------------------------------------------------------------------------------
 # 5. Banks (paper sec. 3.2.2): target/context split, TargetBank, ContextBank
 
-# Context actions are padded to the widest action (bimanual) with a mask (docs/design.md, "The context memory")
-Y_WIDTH = 14
+# Context actions are padded to MAR's action width, the widest action (bimanual), with a mask (docs/design.md, "The
+# context memory"): anp.Y_WIDTH, imported above
 
 
 class DatasetView:

@@ -37,6 +37,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import anp
 import loading
 
 IGNORE_INDEX = -100  # label value that cross-entropy skips (PyTorch / HF convention)
@@ -128,7 +129,7 @@ class MetaVLAConfig:
     mar_hidden: int = 2048  # paper appendix, "MAR Latent Dimension 2048"
     mar_latent: int = 2048
     mar_heads: int = 8
-    mar_y_width: int = 14  # context actions padded to the widest action in the bank (bimanual: 14)
+    mar_y_width: int = anp.Y_WIDTH  # context actions padded to the widest action in the bank
     # Where MAR reads (MAR_READINGS; docs/design.md, "MAR's reading"): "once", one query per sample, the hidden
     # state before the first decoded token (plan or action), whose W_m m is added at every position;
     # "per-position", a query at every decoded position (plan and action tokens), reading the context frames'
@@ -759,11 +760,10 @@ class MetaVLA(nn.Module):
         return self
 
     def _build_mar(self):
-        import anp  # MAR lives in anp.py
-
         c = self.config
-        self.mar = anp.MAR(c.llm.hidden, y_dim=c.mar_y_width, hidden=c.mar_hidden, latent_dim=c.mar_latent,
-                           n_heads=c.mar_heads, stochastic=c.mar_stochastic, attentive=c.mar_attentive)
+        kind = anp.PerPositionMAR if c.mar_reading == "per-position" else anp.MAR
+        self.mar = kind(c.llm.hidden, y_dim=c.mar_y_width, hidden=c.mar_hidden, latent_dim=c.mar_latent,
+                        n_heads=c.mar_heads, stochastic=c.mar_stochastic, attentive=c.mar_attentive)
         # The widened LM head [W | W_m] applied to [h ; m]: W_m starts at zero, so at step 0 MetaVLA
         # computes exactly its backbone's logits (docs/design.md, "MAR's head").
         self.mar_head = nn.Linear(self.mar.out_dim, c.llm.vocab_size, bias=False)
@@ -889,24 +889,28 @@ class MetaVLA(nn.Module):
         P = self.config.n_patches
         return torch.cat([mask[:, :1], mask.new_full((mask.shape[0], P), fill), mask[:, 1:]], dim=1)
 
-    def context_memory(self):
-        """MAR's anp.MARMemory of the installed context. Training encodes the (fixed) context pairs again at
-        every step, so that gradients reach MAR's context encoders; at inference (eval mode, no gradient) the memory
-        is encoded once and reused until the context changes."""
+    def context_memory(self) -> anp.MARMemory:
+        """MAR's encoding of the installed context pairs (anp.MAR.encode_context)."""
         if self.context is None:
             raise RuntimeError("MetaVLA: MAR needs a context memory; call set_context(x_C, y_C, y_mask) first")
-        cached = not (self.training or torch.is_grad_enabled())  # with a gradient, the encoders must see it
-        if cached and self._memory is not None:
-            return self._memory
+        # Wherever a gradient is recorded (training), the pairs are encoded again at each call, so that it reaches
+        # MAR's context encoders, and nothing is kept: the weights are about to change. At inference (eval mode,
+        # no gradient) the memory is encoded once and kept until set_context installs other pairs.
+        if self.training or torch.is_grad_enabled():
+            self._memory = None
+            return self._encode_context()
+        if self._memory is None:
+            self._memory = self._encode_context()
+        return self._memory
+
+    def _encode_context(self) -> anp.MARMemory:
         x_C, y_C, y_mask = self.context
-        set_mask = None
-        if self.config.mar_reading == "per-position":  # set j: every frame's hidden state at its j-th decoded position
-            x_C = x_C.transpose(0, 1)  # (J, Nc, C)
-            decoded = self.config.plan_tokens + y_mask.sum(1)  # (Nc,) a frame with a shorter action has fewer
-            set_mask = torch.arange(len(x_C), device=x_C.device)[:, None] < decoded[None]  # (J, Nc)
-        memory = self.mar.encode_context(x_C, y_C, y_mask, set_mask)
-        self._memory = memory if cached else None
-        return memory
+        if self.config.mar_reading == "once":
+            return self.mar.encode_context(x_C, y_C, y_mask)
+        x_C = x_C.transpose(0, 1)  # (J, Nc, C): set j, every frame's hidden state at its j-th decoded position
+        decoded = self.config.plan_tokens + y_mask.sum(1)  # (Nc,) a frame with a shorter action has fewer
+        set_mask = torch.arange(len(x_C), device=x_C.device)[:, None] < decoded[None]  # (J, Nc)
+        return self.mar.encode_context(x_C, y_C, y_mask, set_mask)
 
     def mar_vector(self, x_T, y_T=None, y_T_mask=None):
         """m = MAR(x_T; context memory), (B, dm) or per position (B, J, dm), and the KL term (stochastic
@@ -1033,7 +1037,7 @@ class MetaVLA(nn.Module):
 
     # inference_mode, not no_grad: it spares every op autograd's bookkeeping (version counters, view tracking;
     # docs/benchmarks.md). Its tensors cannot be saved for a backward, and none is: the actions leave as numpy
-    # arrays, and context_memory reuses its cached memory only where no gradient is recorded.
+    # arrays, and context_memory reuses its kept memory only where no gradient is recorded.
     @torch.inference_mode()
     def predict_action(self, images, instructions, unnorm_key=None, return_plan=False):
         """Greedy actions for a batch of observations: images uint8 (B, H, W, 3) upright (or one (H, W, 3))
@@ -1070,7 +1074,8 @@ class MetaVLA(nn.Module):
                              f"{self.config.mar_sets} decoded positions ({n_plan} plan + {self.config.action_dim} action tokens)")
         memory = self.context_memory() if self.mar is not None else None
         # W_m m (B, V): once per action, or at each decoded position from its own set of the memory
-        bias = 0.0 if memory is None else self.mar_head(self.mar(x_T, memory.at(0) if per_position else memory)[0])
+        bias = 0.0 if memory is None else self.mar_head(self.mar.at_position(x_T, memory, 0) if per_position
+                                                        else self.mar(x_T, memory)[0])
         logits = self.llm.lm_head(x_T) + bias
         tokens = []
         for step in range(n_plan + A):
@@ -1081,7 +1086,7 @@ class MetaVLA(nn.Module):
                 h = self.llm.hidden(self.llm.embed_tokens(next_id[:, None]), torch.ones_like(next_id[:, None]), cache)
                 x = h[:, -1]  # (B, C)
                 if per_position:
-                    bias = self.mar_head(self.mar(x, memory.at(step + 1))[0])
+                    bias = self.mar_head(self.mar.at_position(x, memory, step + 1))
                 logits = self.llm.lm_head(x) + bias
         if was_training:
             self.train()

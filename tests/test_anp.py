@@ -28,8 +28,8 @@ def queries(b=5, seed=2):
 
 
 def test_mlp_keeps_the_sequential_keys_and_numbers():
-    """MLP names its layers as nn.Sequential(Linear, ReLU, Linear, ReLU, Linear) did, so a checkpoint saved from
-    that form loads, and gives the same outputs bit for bit, forward and backward."""
+    """MLP is the reference's batch_mlp as nn.Sequential(Linear, ReLU, Linear, ReLU, Linear): its keys, so that
+    checkpoints load, and its outputs bit for bit, forward and backward."""
     torch.manual_seed(0)
     seq = torch.nn.Sequential(torch.nn.Linear(6, 8), torch.nn.ReLU(), torch.nn.Linear(8, 8), torch.nn.ReLU(),
                               torch.nn.Linear(8, 3))
@@ -227,19 +227,25 @@ def test_short_gp_run_anp_fits_its_context_better_than_np(seed, one_thread):
     assert after["anp"] < before["anp"] and after["anp"] < after["np"] - 0.2, (before, after)
 
 
-@pytest.mark.parametrize("stochastic", [False, True])
-def test_several_context_sets_are_each_their_own_anp(stochastic):
-    """S sets share the pairs' actions (MetaVLA's per-position reading): query j reading set j of a memory of S
-    sets gives what a memory of set j alone gives, and the stochastic KL is the sum of the sets' KLs."""
-    mar = make_mar(stochastic).train()
+@pytest.mark.parametrize("stochastic,attentive", [(False, True), (True, True), (False, False)])
+def test_per_position_sets_are_each_an_anp_of_their_own(stochastic, attentive):
+    """PerPositionMAR, MetaVLA's per-position reading: S sets share the pairs' actions, and query j reading set j
+    of a memory of S sets gives what MAR, the same weights, gives with a memory of set j alone; the stochastic KL
+    is the sum of the sets' KLs. Read one position at a time (at_position, as predict_action decodes), set j
+    gives the batched reading's m at j. The NP (attentive=False) too, in both readings."""
+    torch.manual_seed(0)
+    kwargs = dict(hidden=HIDDEN, latent_dim=LATENT, n_heads=4, stochastic=stochastic, attentive=attentive)
+    mar = anp.MAR(X_DIM, **kwargs).train()
+    per = anp.PerPositionMAR(X_DIM, **kwargs).train()
+    per.load_state_dict(mar.state_dict())
     g = torch.Generator().manual_seed(5)
     _, y_C, y_mask = context(6, 7)
     x_C = torch.randn(3, 6, X_DIM, generator=g)  # (S, Nc, x_dim)
     x_T = torch.randn(4, 3, X_DIM, generator=g)  # (B, S, x_dim)
     y_T, y_T_mask = y_C[:4], y_mask[:4]
     torch.manual_seed(0)
-    m, kl = mar(x_T, mar.encode_context(x_C, y_C, y_mask), y_T, y_T_mask)
-    assert m.shape == (4, 3, mar.out_dim)
+    m, kl = per(x_T, per.encode_context(x_C, y_C, y_mask), y_T, y_T_mask)
+    assert m.shape == (4, 3, per.out_dim)
     kls = []
     for j in range(3):
         torch.manual_seed(0)  # the same noise for z (one draw of (S, dz) against S draws of (1, dz): compare r_T)
@@ -248,10 +254,15 @@ def test_several_context_sets_are_each_their_own_anp(stochastic):
         kls.append(kl_j)
     if stochastic:
         torch.testing.assert_close(kl, sum(kls), rtol=1e-5, atol=1e-6)
-    mar.eval()
-    memory = mar.encode_context(x_C, y_C, y_mask)
-    for j in range(3):  # MARMemory.at(j): set j alone, as predict_action reads it at decoded position j
-        torch.testing.assert_close(mar(x_T[:, j], memory.at(j))[0], mar(x_T, memory)[0][:, j], rtol=1e-5, atol=1e-6)
+    per.eval()
+    memory = per.encode_context(x_C, y_C, y_mask)
+    for j in range(3):
+        torch.testing.assert_close(per.at_position(x_T[:, j], memory, j), per(x_T, memory)[0][:, j], rtol=1e-5,
+                                   atol=1e-6)
+    with pytest.raises(ValueError, match="PerPositionMAR expects x_T"):
+        per(x_T[:, 0], memory)
+    with pytest.raises(ValueError, match="a memory of one context set"):
+        mar(x_T[:, 0], memory)
 
 
 def test_attention_weights_are_the_softmax_that_weighs_the_values():

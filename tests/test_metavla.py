@@ -343,7 +343,7 @@ def test_per_position_reading_adds_each_positions_own_w_m_m_at_the_decoded_posit
         assert moved.nonzero()[:, 0].tolist() == list(range(int(query[b]), int(query[b]) + 9))  # not EOS's
         for j in (0, 4, 8):
             t = int(query[b]) + j
-            want = model.mar_head(model.mar(h[b, t][None], memory.at(j))[0])[0]
+            want = model.mar_head(model.mar.at_position(h[b, t][None], memory, j))[0]
             torch.testing.assert_close(out.logits[b, t] - plain[b, t], want, rtol=1e-4, atol=1e-5)
 
 
