@@ -301,10 +301,10 @@ class VLAPolicy:
     def __init__(self, checkpoint: str, device: str, unnorm_key: str | None = None, mar: str = "on",
                  context: str = "trained", seed: int = DEFAULT_SEED, data: str | None = None,
                  memory_world: str = "toy", center_crop: bool | None = None):
-        from metavla import MetaVLA
+        import metavla
 
         crop = {} if center_crop is None else {"center_crop": center_crop}  # None: the checkpoint's own setting
-        self.model = MetaVLA.from_pretrained(checkpoint, device=device, **crop).eval()
+        self.model = metavla.MetaVLA.from_pretrained(checkpoint, device=device, **crop).eval()
         if self.model.config.action_dim != len(DUMMY_ACTION):
             raise EvalError(f"{checkpoint}: action_dim {self.model.config.action_dim}, the target suites act in 7-D")
         if (mar == "off" or context != "trained") and self.model.mar is None:
@@ -318,13 +318,13 @@ class VLAPolicy:
             except toy_controls.ControlError as e:
                 raise EvalError(str(e)) from None
         if context == "shuffled":
-            self.model.shuffle_context(seed)
+            metavla.shuffle_context(self.model, seed)
         if context == "redraw":
             import train
 
             train.fresh_context(self.model, Path(checkpoint).parent, data, seed)
         if mar == "off":
-            self.model.without_mar()
+            metavla.without_mar(self.model)
         self.image_size = self.model.config.image_size
         self.unnorm_key = unnorm_key
         self._keys: dict[str, str] = {}
@@ -332,8 +332,10 @@ class VLAPolicy:
     def key_for(self, suite: str) -> str:
         """OpenVLA un-normalises with the suite's own statistics (unnorm_key = task_suite_name, or its _no_noops)."""
         if suite not in self._keys:
+            import metavla
+
             try:
-                self._keys[suite] = self.model.resolve_unnorm_key(self.unnorm_key or suite)
+                self._keys[suite] = metavla.resolve_unnorm_key(self.model.dataset_statistics, self.unnorm_key or suite)
             except KeyError as e:
                 raise EvalError(f"{e.args[0]} (choose one with --unnorm-key)") from None
         return self._keys[suite]
@@ -406,8 +408,8 @@ class RunSpec:
     video_trials: int = 1
     threads: int | None = None
     weights: str | None = None  # weights_stamp(checkpoint)
-    mar: str = "on"  # "off": W_m m left out of the logits (MetaVLA.without_mar)
-    context: str = "trained"  # "shuffled": the memory's actions permuted across its pairs (MetaVLA.shuffle_context);
+    mar: str = "on"  # "off": W_m m left out of the logits (metavla.without_mar)
+    context: str = "trained"  # "shuffled": the memory's actions permuted across its pairs (metavla.shuffle_context);
     # "redraw": a draw of the run's context bank that training never made (train.fresh_context)
     data: str | None = None  # --context redraw: the run's data directory, if it moved
     world: str = "toy"  # a toy_controls world with the environment's fact, "hidden-goal:0,2,1,0"

@@ -3,13 +3,14 @@
 OpenVLA arrives with pre-trained vision towers and Llama-2's tokenizer; a tiny model trained from scratch on
 the toy world has neither, and within minutes on a CPU it learns to act only with help (docs/tiny_run.md):
   * its text tokenizer: SentencePiece trained on the run's own instructions (`text_tokenizer`);
+  * ordinal rows for the 256 action ids in its LM head and embedding, the bins' order (`ordinal_action_rows`);
   * stage 0: the vision tower pre-trained on the toy states, where each thing is (`pretrain_vision`);
   * plans: before each action the decoder names the gripper's position, the object it heads for and where
     that is (`plan_labels`, the labels; train.py puts them in the batch's tokens);
   * stage 1, for models without plans: "where should the gripper go?" questions (`pretrain_grounding`).
 
-train.py calls text_tokenizer, check, before_training, plan_labels and batch_plans; none of this runs for a
-real model (--init), and each part is refused on data that is not the toy world's.
+train.py calls text_tokenizer, ordinal_action_rows, check, before_training, plan_labels and batch_plans; none of this
+runs for a real model (--init), and each part is refused on data that is not the toy world's.
 
 References: Zawalski et al. 2024, embodied chain-of-thought (the plans); OpenVLA's prompt
 (prismatic/vla/datasets/datasets.py); toy_world.py (the states, the expert's plan).
@@ -70,6 +71,38 @@ def template_pieces(template: str) -> tuple[str, str]:
     (spaces as U+2581, the dummy prefix in front): PROMPT -> ("\u2581In:\u2581What...\u2581to", "?\nOut:")."""
     head, tail = template.split("{}")
     return "\u2581" + head.strip().replace(" ", "\u2581"), tail
+
+
+# ----------------------------------------------------------------------------------------------------
+# Action embeddings: the bins' order, given at initialisation
+
+ORDINAL_FREQUENCIES, ORDINAL_SCALE = 4, 0.5  # 4 frequencies, rows of norm 1 (the default Linear rows: about 0.6)
+
+
+@torch.no_grad()
+def ordinal_action_rows(model: mv.MetaVLA, scale: float = ORDINAL_SCALE, seed: int = 0) -> mv.MetaVLA:
+    """Give the 256 action ids' rows of the LM head and of the input embedding an ordinal code, for a decoder
+    trained from scratch (the tiny run; OpenVLA's rows come from Llama-2's last 256 pieces):
+
+        row(v) = scale * sum_j [cos(w_j v) u_j + sin(w_j v) u'_j],   w_j = (pi / 2) 2^j,  j < 4,
+
+    v the bin's centre in [-1, 1], u_j, u'_j fixed random orthonormal directions (C,). A hidden state
+    h = a row(v*) then scores bin b with a scale^2 sum_j cos(w_j (v_b - v*)): highest at the bin of v*,
+    lower the farther a bin lies from it. With random rows, a decoder must learn from data alone that
+    bin 130 lies between bins 129 and 131, for each of the 256 bins; it learnt slowly (docs/design.md, "Action
+    embeddings").
+    """
+    at, C = model.action_tokenizer, model.config.llm.hidden
+    generator = torch.Generator().manual_seed(seed)
+    basis, _ = torch.linalg.qr(torch.randn(C, 2 * ORDINAL_FREQUENCIES, generator=generator))  # (C, 2J)
+    ids = torch.arange(at.begin_id + 1, model.config.base_vocab)  # (256,) the action ids
+    v = torch.as_tensor(at.decode(ids.numpy()), dtype=torch.float32)  # (256,) their bins' centres
+    w = torch.pi / 2 * 2.0 ** torch.arange(ORDINAL_FREQUENCIES)  # (J,)
+    code = torch.cat([torch.cos(v[:, None] * w), torch.sin(v[:, None] * w)], dim=1)  # (256, 2J)
+    rows = scale * code @ basis.T  # (256, C), each of norm scale * sqrt(J)
+    for table in (model.llm.lm_head.weight, model.llm.embed_tokens.weight):
+        table[ids] = rows.to(table)
+    return model
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -449,7 +449,7 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
         torch.manual_seed(cfg.seed)
         config = mv.MetaVLAConfig.tiny(text_vocab=tokenizer.vocab_size, plan_tokens=cfg.plan_tokens, **overrides)
         model = mv.MetaVLA(config, tokenizer)
-        model = model.ordinal_action_rows().to(device)  # a decoder from scratch: the bins' order given at init
+        model = toy_curriculum.ordinal_action_rows(model).to(device)  # a decoder from scratch: the bins' order
     else:
         raise TrainError("no model: pass --init DIR (e.g. the openvla-7b checkpoint) or use --tiny")
     if cfg.image_aug and "center_crop" not in overrides and not model.config.center_crop:

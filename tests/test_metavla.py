@@ -14,6 +14,8 @@ import transformers
 
 import loading
 import metavla as mv
+import openvla_hf
+import toy_curriculum
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -125,7 +127,7 @@ def _timm_pair(kind):
 def test_vit_features_match_timm(kind, tmp_path):
     ref, config = _timm_pair(kind)
     loading.save_tensors(ref.state_dict(), tmp_path / "model.safetensors")
-    table = mv.vit_key_table("", "", config, layer_scale="gamma")
+    table = openvla_hf.vit_key_table("", "", config, layer_scale="gamma")
     ours = loading.load_into(lambda: mv.ViT(config), [tmp_path / "model.safetensors"], table, torch.float32, "cpu").eval()
     assert len(ours.blocks) == 3  # block 3 (the last) is skipped by name: features come from block 2
     x = torch.randn(2, 3, 28, 28)
@@ -243,7 +245,7 @@ def test_plan_tokens_come_first_and_are_scored_apart(tiny):
     assert out.loss.item() == pytest.approx(out.ce.item() + out.plan_ce.item(), rel=1e-5)
     hits = out.logits[0, where[2:9]].argmax(-1) == full[where[2:9]]
     assert out.action_accuracy.item() == pytest.approx(hits.float().mean().item())
-    y, y_mask = model.label_actions(model.expand_mask(labels, mv.IGNORE_INDEX))
+    y, y_mask = mv.label_actions(model.expand_mask(labels, mv.IGNORE_INDEX), model)
     assert y_mask[0].tolist() == [True] * 7 + [False] * 7
     np.testing.assert_allclose(y[0, :7].numpy(), at.decode(at.encode(actions[0])), atol=1e-6)
 
@@ -314,7 +316,7 @@ def per_position_model(seed=0, scale=0.5):
     """mar_model with MAR reading at each of the 2 + 7 decoded positions (plan, then action tokens)."""
     torch.manual_seed(seed)
     model = mv.MetaVLA(mv.MetaVLAConfig.tiny(mar=True, mar_reading="per-position", plan_tokens=2)).eval()
-    model.ordinal_action_rows()  # the greedy decoder then picks action bins, which differ by input
+    toy_curriculum.ordinal_action_rows(model)  # the greedy decoder then picks action bins, which differ by input
     with torch.no_grad():
         model.mar_head.weight.normal_(0, scale)
     J = model.config.mar_sets
@@ -336,7 +338,7 @@ def test_per_position_reading_adds_each_positions_own_w_m_m_at_the_decoded_posit
         full_labels = model.expand_mask(labels, mv.IGNORE_INDEX)
         h = model.llm.hidden(model.embed(px, ids), model.expand_mask(mask, 1))
         memory = model.context_memory()
-        plain = copy.deepcopy(model).without_mar()(px, ids, mask, labels).logits
+        plain = mv.without_mar(copy.deepcopy(model))(px, ids, mask, labels).logits
     query = (full_labels != mv.IGNORE_INDEX).long().argmax(1) - 1
     for b in range(2):
         moved = (out.logits[b] - plain[b]).abs().amax(-1) > 0  # (T',)
@@ -383,7 +385,7 @@ def test_without_mar_gives_exactly_the_logits_of_the_same_weights_without_mar():
         sft = mv.MetaVLA(mv.MetaVLAConfig.tiny()).eval()
         sft.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("mar")})
         plain = sft(px, ids, mask).logits
-        off = model.without_mar()(px, ids, mask).logits
+        off = mv.without_mar(model)(px, ids, mask).logits
     assert torch.equal(off, plain) and not torch.allclose(with_mar, plain)
     assert model.mar is None and model.context is None and not model.config.mar
 
@@ -397,13 +399,13 @@ def test_a_shuffled_context_moves_the_logits_and_keeps_the_pairs_observations():
     px = torch.randn(1, 3, 64, 64)
     with torch.no_grad():
         before = model(px, ids, mask).logits
-        model.shuffle_context(seed=7)
+        mv.shuffle_context(model, seed=7)
         after = model(px, ids, mask).logits
     x_S, y_S, _ = model.context
     assert torch.equal(x_S, x_C) and not torch.equal(y_S, y_C)
     assert sorted(map(tuple, y_S.tolist())) == sorted(map(tuple, y_C.tolist()))  # the same actions, moved
     assert (after - before).abs().max() > 1e-3
-    again = mar_model().shuffle_context(seed=7).context[1]
+    again = mv.shuffle_context(mar_model(), seed=7).context[1]
     assert torch.equal(again, y_S)
 
 
@@ -426,11 +428,11 @@ def test_predict_action_decodes_the_plan_first(tiny):
 
 
 def test_ordinal_action_rows_score_nearby_bins_higher():
-    """MetaVLA.ordinal_action_rows: a hidden state along one bin's row scores the bins by their distance from
+    """toy_curriculum.ordinal_action_rows: a hidden state along one bin's row scores the bins by their distance from
     it, in both tables, and leaves the text rows alone."""
     model = mv.MetaVLA(mv.MetaVLAConfig.tiny())
     before = model.llm.lm_head.weight.detach().clone()
-    model.ordinal_action_rows()
+    toy_curriculum.ordinal_action_rows(model)
     at, ids = model.action_tokenizer, torch.arange(model.action_tokenizer.begin_id + 1, model.config.base_vocab)
     centres = torch.as_tensor(at.decode(ids.numpy()))
     for table in (model.llm.lm_head.weight, model.llm.embed_tokens.weight):
@@ -463,7 +465,7 @@ def test_batched_predict_action_equals_single_calls(tiny):
     """Three observations in one batch (padded prompts of three lengths) decode the actions they decode alone.
     The random model's argmax lands on text ids, which decode to the extreme bins, for every input alike: with
     the ordinal action rows it picks action bins, which differ from observation to observation."""
-    tiny.ordinal_action_rows()
+    toy_curriculum.ordinal_action_rows(tiny)
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
     instructions = ["put the red bowl on the plate", "stack the boxes", "push the blue plate to the left edge"]
@@ -498,14 +500,14 @@ def test_predict_action_rejects_bad_images(tiny):
         tiny.predict_action(np.zeros((2, 64, 64), np.uint8), ["a", "b"])
 
 
-def test_unnorm_key_resolution(tiny):
-    tiny.dataset_statistics = {"libero_spatial_no_noops": {}, "libero_goal": {}}
-    assert tiny.resolve_unnorm_key("libero_spatial") == "libero_spatial_no_noops"
-    assert tiny.resolve_unnorm_key("libero_goal") == "libero_goal"
+def test_unnorm_key_resolution():
+    stats = {"libero_spatial_no_noops": {}, "libero_goal": {}}
+    assert mv.resolve_unnorm_key(stats, "libero_spatial") == "libero_spatial_no_noops"
+    assert mv.resolve_unnorm_key(stats, "libero_goal") == "libero_goal"
     with pytest.raises(KeyError, match="libero_goal"):
-        tiny.resolve_unnorm_key(None)
+        mv.resolve_unnorm_key(stats, None)
     with pytest.raises(KeyError, match="available"):
-        tiny.resolve_unnorm_key("bridge_orig")
+        mv.resolve_unnorm_key(stats, "bridge_orig")
 
 
 # ---------------------------------------------------------------------------------------------------

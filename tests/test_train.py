@@ -108,7 +108,7 @@ def test_each_recipe_trains_and_acts(toy, tmp_path, recipe, aux, reading):
         with torch.no_grad():
             px = model.preprocess(image[None])
             before = model(px, ids, mask).logits
-            after = model.shuffle_context(seed=1)(px, ids, mask).logits
+            after = mv.shuffle_context(model, seed=1)(px, ids, mask).logits
         assert not torch.equal(before, after)
 
 
