@@ -311,18 +311,19 @@ class VLAPolicy:
             flag = "--mar off" if mar == "off" else f"--context {context}"
             raise EvalError(f"{flag}: {checkpoint} has no MAR (an SFT checkpoint), so there is no context to take apart")
         if memory_world != "toy" and self.model.mar is not None:  # a toy_controls world: the memory under its fact
+            import run_data
             import toy_controls
 
             try:
-                toy_controls.world_memory(self.model, Path(checkpoint).parent, *memory_world.split(":", 1), seed)
+                run_data.world_memory(self.model, Path(checkpoint).parent, *memory_world.split(":", 1), seed)
             except toy_controls.ControlError as e:
                 raise EvalError(str(e)) from None
         if context == "shuffled":
             metavla.shuffle_context(self.model, seed)
         if context == "redraw":
-            import train
+            import run_data
 
-            train.fresh_context(self.model, Path(checkpoint).parent, data, seed)
+            run_data.fresh_context(self.model, Path(checkpoint).parent, data, seed)
         if mar == "off":
             metavla.without_mar(self.model)
         self.image_size = self.model.config.image_size
@@ -410,7 +411,7 @@ class RunSpec:
     weights: str | None = None  # weights_stamp(checkpoint)
     mar: str = "on"  # "off": W_m m left out of the logits (metavla.without_mar)
     context: str = "trained"  # "shuffled": the memory's actions permuted across its pairs (metavla.shuffle_context);
-    # "redraw": a draw of the run's context bank that training never made (train.fresh_context)
+    # "redraw": a draw of the run's context bank that training never made (run_data.fresh_context)
     data: str | None = None  # --context redraw: the run's data directory, if it moved
     world: str = "toy"  # a toy_controls world with the environment's fact, "hidden-goal:0,2,1,0"
     memory_world: str = "toy"  # the same world with the memory's fact (--memory-fact)

@@ -233,7 +233,7 @@ class WorldContextBank(data.ContextBank):
 
 def make_banks(world: str, cfg, suites: dict, aux: dict, rank: int, world_size: int):
     """The world's banks: the goal suite's target split as the only targets; for MetaVLA the context bank of every
-    suite's context split (the goal suite's first) and the auxiliary tasks, as train.make_banks splits them."""
+    suite's context split (the goal suite's first) and the auxiliary tasks, as run_data.make_banks splits them."""
     splits = {name: data.split_demos(ds, cfg.context_fraction, cfg.seed) for name, ds in suites.items()}
     targets = WorldTargetBank(world, splits[SUITE][0], cfg.batch_size, cfg.K, cfg.seed, rank, world_size)
     if not cfg.uses_mar:
@@ -279,22 +279,3 @@ class WorldBenchmark(toy_world.ToyBenchmark):
         if self.world == "hidden-embodiment":
             return TransformedEnv(self.tasks[i], self.fact)
         return toy_world.ToyEnv(self.tasks[i], image_size)
-
-
-def world_memory(model, run_dir, world: str, fact_text: str, seed: int) -> None:
-    """Install the memory a world's policy acts with: a draw of the run's context bank under `fact_text`, encoded
-    by the checkpoint's weights (train.refresh_context); a draw index past training's, so the pairs are new."""
-    import loading
-    import train
-
-    config = run_dir / "train_config.json"
-    if not config.is_file():
-        raise ControlError(f"--world {world}: {config} is missing (the memory is drawn from the run's context bank)")
-    cfg = train.TrainConfig(**loading.read_json(config))
-    if cfg.world != world:
-        raise ControlError(f"--world {world}: the run in {run_dir} was trained in world {cfg.world!r}")
-    suites, aux = train.load_suites(cfg, tiny=not cfg.data)  # the world's suites (train.load_suites)
-    _, bank = make_banks(world, cfg, suites, aux, 0, 1)
-    bank.fact, bank.draws = parse_fact(world, fact_text), cfg.max_steps // cfg.K + 1 + seed  # training drew 0 .. max // K
-    plans = train.run_plans(cfg, suites, aux, model) if model.config.mar_sets > 1 else None
-    train.refresh_context(model, bank, plans)

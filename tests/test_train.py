@@ -22,6 +22,7 @@ import loading
 import loop
 import metavla as mv
 import openvla_fixture
+import run_data
 import toy_curriculum
 import toy_world
 import train
@@ -795,7 +796,7 @@ def test_evaluation_can_take_the_context_apart(toy, tmp_path, capsys):
     ckpt = run(toy, tmp_path / "meta", "--max-steps", "2")
     model = mv.MetaVLA.from_pretrained(ckpt)
     trained = model.context
-    train.fresh_context(model, tmp_path / "meta", None, seed=7)
+    run_data.fresh_context(model, tmp_path / "meta", None, seed=7)
     assert model.context[0].shape == trained[0].shape and not torch.equal(model.context[0], trained[0])
     assert model.context[2].sum() == trained[2].sum()  # the same tasks, so the same action widths
     for flags in (["--mar", "off"], ["--context", "shuffled"], ["--context", "redraw"]):
