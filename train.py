@@ -682,6 +682,19 @@ def start_run(argv) -> Run:
         raise
 
 
+@dataclass
+class RunInput:
+    """What the command line asks for, checked: the flags, the run they resume, the device."""
+
+    args: argparse.Namespace
+    cfg: TrainConfig
+    overrides: dict  # MODEL_FLAGS given (or, resumed, the run's own)
+    tiny: bool
+    resume: dict | None  # train_state.pt of the run --resume continues
+    device: torch.device
+    vision_from: Path | None  # --vision-from's tower file (not on resume: the checkpoint holds the tower)
+
+
 def _start_run(argv, lock: RunLock) -> Run:
     rank, world, local = (int(os.environ.get(k, d)) for k, d in (("RANK", 0), ("WORLD_SIZE", 1), ("LOCAL_RANK", 0)))
     # Input first: every rank checks the flags and the data on its own before the process group exists, so that
@@ -689,83 +702,21 @@ def _start_run(argv, lock: RunLock) -> Run:
     # connection errors of their next collective call). The model is built after the barrier, on every rank
     # alike: a bad --init fails all of them there, before their first collective call.
     with input_checks():
-        args, cfg, overrides = parse_args(argv)
-        tiny, resume = args.tiny, None
-        if args.resume:
-            if args.overwrite:
-                raise TrainError(f"--resume {args.resume} and --overwrite: give one (--resume continues the run, "
-                                 "--overwrite replaces it)")
-            if args.out is not None and Path(args.out) != Path(args.resume):
-                raise TrainError(f"--resume {args.resume} and --out {args.out}: a resumed run writes to its own "
-                                 "directory; drop --out")
-            if rank == 0 and Path(args.resume).is_dir():  # a missing run is refused by load_train_state
-                lock.claim(Path(args.resume), "--resume")
-            resume = load_train_state(Path(args.resume))
-            stored = TrainConfig(**resume["train_config"])
-            trained = {f.name: getattr(stored, f.name) for f in fields(TrainConfig) if f.name not in RESUMABLE}
-            if any(getattr(args, n) is not None for n in MODEL_FLAGS):  # the model is rebuilt as the run built it
-                trained |= trained_model_flags(Path(args.resume), resume["model_overrides"])
-            for name, value in trained.items():
-                given = getattr(args, name)
-                if given is not None and given != value:
-                    (was, now), flag = differing_values(name, value, given), "--" + name.replace("_", "-")
-                    raise TrainError(f"--resume {args.resume}: the checkpoint was trained with {was}, not {now}; drop "
-                                     f"{now if isinstance(given, bool) else flag} to continue its run, or start a new "
-                                     "--out instead")
-            changes = {n: getattr(args, n) for n in RESUMABLE if getattr(args, n) is not None}
-            cfg = dataclasses.replace(stored, **{**changes, "out": args.resume})
-            tiny, overrides = resume["tiny"], resume["model_overrides"]
-            if cfg.max_steps < resume["step"]:
-                raise TrainError(f"--max-steps {cfg.max_steps}: the run in {args.resume} has trained {resume['step']} "
-                                 "steps already; pass as many or more")
-        else:
-            if rank == 0:  # the one process that writes to --out claims it, then finds it empty
-                lock.claim(Path(cfg.out), "--out")
-            check_out(Path(cfg.out), args.overwrite)
-        if args.threads < 0:
-            raise TrainError(f"--threads must be 0 (torch's choice) or more, got {args.threads}")
-        device = pick_device(args.device, world, local)
-        vision_from = vision_tower_file(cfg.vision_from) if cfg.vision_from and not resume else None
-        if cfg.init and not cfg.init.startswith(loading.HUB_PREFIX):  # a missing --init now, not after the data
-            init = loading.resolve_path(cfg.init)
-            if not (init / "config.json").is_file():
-                raise TrainError(f"--init {cfg.init}: {init / 'config.json'}: missing (expected a checkpoint "
-                                 f"directory){loading.run_directory_hint(cfg.init)}")
-    meta = {"tiny": tiny, "model_overrides": overrides}
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if device.type == "cuda" and world > 1:
-        torch.cuda.set_device(device)
+        run = read_input(argv, rank, world, local, lock)
+    cfg = run.cfg
+    if run.args.threads:
+        torch.set_num_threads(run.args.threads)
+    if run.device.type == "cuda" and world > 1:
+        torch.cuda.set_device(run.device)
     evaluate.seed_everything(cfg.seed + rank)
-
-    # The one wait: the toy demos, when missing, are made by rank 0 alone; the other ranks read them after the
-    # barrier below. The VERSION file is written last, so its presence says the folder is complete.
-    waits = world > 1 and rank != 0 and tiny and not cfg.data and not (TOY_DATA_DIR / "VERSION").exists()
-    if not waits:
-        with input_checks():
-            suites, aux = load_suites(cfg, tiny)
-    if world > 1:
-        # From here on a rank that fails leaves without taking the group down: its one line is printed at once,
-        # before torchrun, seeing a process exit, ends the others.
-        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
-        torch.distributed.barrier()  # rank 0 has made the toy demos, if they were missing
+    suites, aux = load_data_and_join(run, rank, world)
     with input_checks():
-        if waits:
-            suites, aux = load_suites(cfg, tiny)
         target_bank, context_bank = make_banks(cfg, suites, aux, rank, world)
-        tokenizer = None
-        if tiny and not cfg.init:  # a resumed run reads the text as its checkpoint does
-            stored = Path(args.resume or "") / "checkpoint" / "tokenizer.model"
-            tokenizer = mv.SentencePieceTokenizer(stored) if resume else toy_curriculum.text_tokenizer(suites, aux)
-        model = build_model(cfg, tiny, overrides, device, tokenizer)  # same seed, so every rank starts from the same weights
-        model.dataset_statistics = statistics(suites, aux)
-        if not resume:  # the toy-only stages, each refused by its flag in the order they run, before any trains
-            toy_curriculum.check(cfg, curriculum_suites(cfg, suites))
+        model = model_for_run(run, suites, aux)
         plans = run_plans(cfg, suites, aux, model)
-        if vision_from is not None:
-            load_vision_tower(model, vision_from)
-    if resume:  # the checkpoint holds what the curriculum made
+        if run.vision_from is not None:
+            load_vision_tower(model, run.vision_from)
+    if run.resume:  # the checkpoint holds what the curriculum made
         stages, vision_tower = {}, None
         if cfg.freeze_vision:
             model.towers.requires_grad_(False)
@@ -775,40 +726,142 @@ def _start_run(argv, lock: RunLock) -> Run:
     optimizer = loop.adamw(trainable, cfg)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
     start, last_draw = 0, None
-    if resume:
-        load_weights(model, Path(args.resume) / "checkpoint")
-        optimizer.load_state_dict(resume["optimizer"])
-        target_bank.load_state_dict(resume["target_bank"])
-        if context_bank:
-            context_bank.load_state_dict(resume["context_bank"])
-        set_rng_state(resume["rng"], generator)
-        start, last_draw = resume["step"], resume["last_draw"]
-        if resume["training_context"] is not None:
-            model.set_context(*resume["training_context"])
+    if run.resume:
+        start, last_draw = restore_state(run, model, optimizer, target_bank, context_bank, generator)
     model.train()
     net = model
     if world > 1:
-        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[run.device.index] if run.device.type == "cuda"
+                                                  else None)
     out = Path(cfg.out)
-    is_main = rank == 0
-    if is_main:
-        if args.overwrite:  # the checks have passed: only now does the old run go
-            remove_run(out)
-        out.mkdir(parents=True, exist_ok=True)
-        if resume:
-            truncate_metrics(out / "metrics.jsonl", start)
-            truncate_metrics(out / CURVE, start)
-        (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
-        if vision_tower is not None:
-            loading.save_tensors(vision_tower, out / VISION_TOWER)
+    metrics_file = None
+    if rank == 0:
+        write_run_files(run, out, start, vision_tower)
         n_trainable = sum(p.numel() for p in trainable)
         print(f"recipe {cfg.recipe} | aux {cfg.aux} | targets {', '.join(target_suites(cfg, suites))} | "
               f"{n_trainable / 1e6:.2f}M trainable of {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M | "
-              f"device {device} x {world}", file=sys.stderr)
-    metrics_file = open(out / "metrics.jsonl", "a" if resume else "w") if is_main else None
-    return Run(cfg, meta, rank, world, device, suites, model, net, optimizer, target_bank, context_bank, generator,
+              f"device {run.device} x {world}", file=sys.stderr)
+        metrics_file = open(out / "metrics.jsonl", "a" if run.resume else "w")
+    meta = {"tiny": run.tiny, "model_overrides": run.overrides}
+    return Run(cfg, meta, rank, world, run.device, suites, model, net, optimizer, target_bank, context_bank, generator,
                plans, stages, start, last_draw, out, metrics_file, lock)
+
+
+def read_input(argv, rank: int, world: int, local: int, lock: RunLock) -> RunInput:
+    """The flags, checked; --out claimed (rank 0) and found empty, or the --resume run claimed and its state read;
+    the device; --vision-from's file and --init's directory found."""
+    args, cfg, overrides = parse_args(argv)
+    tiny, resume = args.tiny, None
+    if args.resume:
+        cfg, tiny, overrides, resume = resumed_run(args, rank, lock)
+    else:
+        if rank == 0:  # the one process that writes to --out claims it, then finds it empty
+            lock.claim(Path(cfg.out), "--out")
+        check_out(Path(cfg.out), args.overwrite)
+    if args.threads < 0:
+        raise TrainError(f"--threads must be 0 (torch's choice) or more, got {args.threads}")
+    device = pick_device(args.device, world, local)
+    vision_from = vision_tower_file(cfg.vision_from) if cfg.vision_from and not resume else None
+    if cfg.init and not cfg.init.startswith(loading.HUB_PREFIX):  # a missing --init now, not after the data
+        init = loading.resolve_path(cfg.init)
+        if not (init / "config.json").is_file():
+            raise TrainError(f"--init {cfg.init}: {init / 'config.json'}: missing (expected a checkpoint "
+                             f"directory){loading.run_directory_hint(cfg.init)}")
+    return RunInput(args, cfg, overrides, tiny, resume, device, vision_from)
+
+
+def resumed_run(args, rank: int, lock: RunLock) -> tuple[TrainConfig, bool, dict, dict]:
+    """--resume: the run's directory claimed (rank 0), its train_state.pt read, and the flags given checked against
+    the ones it trained with (only RESUMABLE ones may change) -> (its config, tiny, model overrides, state)."""
+    if args.overwrite:
+        raise TrainError(f"--resume {args.resume} and --overwrite: give one (--resume continues the run, "
+                         "--overwrite replaces it)")
+    if args.out is not None and Path(args.out) != Path(args.resume):
+        raise TrainError(f"--resume {args.resume} and --out {args.out}: a resumed run writes to its own "
+                         "directory; drop --out")
+    if rank == 0 and Path(args.resume).is_dir():  # a missing run is refused by load_train_state
+        lock.claim(Path(args.resume), "--resume")
+    resume = load_train_state(Path(args.resume))
+    stored = TrainConfig(**resume["train_config"])
+    trained = {f.name: getattr(stored, f.name) for f in fields(TrainConfig) if f.name not in RESUMABLE}
+    if any(getattr(args, n) is not None for n in MODEL_FLAGS):  # the model is rebuilt as the run built it
+        trained |= trained_model_flags(Path(args.resume), resume["model_overrides"])
+    for name, value in trained.items():
+        given = getattr(args, name)
+        if given is not None and given != value:
+            (was, now), flag = differing_values(name, value, given), "--" + name.replace("_", "-")
+            raise TrainError(f"--resume {args.resume}: the checkpoint was trained with {was}, not {now}; drop "
+                             f"{now if isinstance(given, bool) else flag} to continue its run, or start a new "
+                             "--out instead")
+    changes = {n: getattr(args, n) for n in RESUMABLE if getattr(args, n) is not None}
+    cfg = dataclasses.replace(stored, **{**changes, "out": args.resume})
+    if cfg.max_steps < resume["step"]:
+        raise TrainError(f"--max-steps {cfg.max_steps}: the run in {args.resume} has trained {resume['step']} "
+                         "steps already; pass as many or more")
+    return cfg, resume["tiny"], resume["model_overrides"], resume
+
+
+def load_data_and_join(run: RunInput, rank: int, world: int) -> tuple[dict, dict]:
+    """The run's suites and auxiliary tasks (load_suites), and, under torchrun, the process group joined. The one
+    wait: the toy demos, when missing, are made by rank 0 alone; the other ranks read them after the barrier. The
+    VERSION file is written last, so its presence says the folder is complete."""
+    cfg = run.cfg
+    waits = world > 1 and rank != 0 and run.tiny and not cfg.data and not (TOY_DATA_DIR / "VERSION").exists()
+    if not waits:
+        with input_checks():
+            suites, aux = load_suites(cfg, run.tiny)
+    if world > 1:
+        # From here on a rank that fails leaves without taking the group down: its one line is printed at once,
+        # before torchrun, seeing a process exit, ends the others.
+        torch.distributed.init_process_group("nccl" if run.device.type == "cuda" else "gloo")
+        torch.distributed.barrier()  # rank 0 has made the toy demos, if they were missing
+    if waits:
+        with input_checks():
+            suites, aux = load_suites(cfg, run.tiny)
+    return suites, aux
+
+
+def model_for_run(run: RunInput, suites: dict, aux: dict) -> mv.MetaVLA:
+    """The run's model (build_model) with its datasets' statistics; a tiny model reads text with the run's own
+    tokenizer, or a resumed run's. The toy-only stages are checked here, before any trains."""
+    cfg, tokenizer = run.cfg, None
+    if run.tiny and not cfg.init:  # a resumed run reads the text as its checkpoint does
+        stored = Path(run.args.resume or "") / "checkpoint" / "tokenizer.model"
+        tokenizer = mv.SentencePieceTokenizer(stored) if run.resume else toy_curriculum.text_tokenizer(suites, aux)
+    model = build_model(cfg, run.tiny, run.overrides, run.device, tokenizer)  # same seed: every rank's weights alike
+    model.dataset_statistics = statistics(suites, aux)
+    if not run.resume:  # the toy-only stages, each refused by its flag in the order they run
+        toy_curriculum.check(cfg, curriculum_suites(cfg, suites))
+    return model
+
+
+def restore_state(run: RunInput, model, optimizer, target_bank, context_bank, generator) -> tuple[int, dict | None]:
+    """--resume: the weights, the optimiser, both banks, the augmentation's RNG and the memory the loop last trained
+    with, as the run saved them -> (its step, its last context draw)."""
+    resume = run.resume
+    load_weights(model, Path(run.args.resume) / "checkpoint")
+    optimizer.load_state_dict(resume["optimizer"])
+    target_bank.load_state_dict(resume["target_bank"])
+    if context_bank:
+        context_bank.load_state_dict(resume["context_bank"])
+    set_rng_state(resume["rng"], generator)
+    if resume["training_context"] is not None:
+        model.set_context(*resume["training_context"])
+    return resume["step"], resume["last_draw"]
+
+
+def write_run_files(run: RunInput, out: Path, start: int, vision_tower: dict | None) -> None:
+    """Rank 0, once every check has passed: the old run goes (--overwrite), a resumed run's rows after its step go,
+    and train_config.json (and stage 0's tower) are written."""
+    if run.args.overwrite:  # the checks have passed: only now does the old run go
+        remove_run(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if run.resume:
+        truncate_metrics(out / "metrics.jsonl", start)
+        truncate_metrics(out / CURVE, start)
+    (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(run.cfg), indent=2) + "\n")
+    if vision_tower is not None:
+        loading.save_tensors(vision_tower, out / VISION_TOWER)
 
 
 def finish_run(r: Run) -> dict:

@@ -468,7 +468,7 @@ def test_stale_toy_cache_is_refused(tmp_path, monkeypatch):
     another expert's actions, and a folder without VERSION may be an interrupted make."""
     cache = tmp_path / "toy_data"
     (cache / "toy_spatial").mkdir(parents=True)
-    monkeypatch.setattr(train, "TOY_DATA_DIR", cache)
+    monkeypatch.setattr(run_data, "TOY_DATA_DIR", cache)  # where load_suites looks
     flags = ["--tiny", "--max-steps", "1", "--out", str(tmp_path / "run")]
     with pytest.raises(train.TrainError, match="no VERSION file"):
         train.train(flags)
