@@ -59,7 +59,8 @@ class ViTConfig:
 
     def __post_init__(self):
         if self.image_size % self.patch_size:
-            raise ValueError(f"ViTConfig: image_size {self.image_size} must be a multiple of patch_size {self.patch_size}")
+            raise ValueError(f"ViTConfig: image_size {self.image_size} must be a multiple of patch_size "
+                             f"{self.patch_size}")
         if self.dim % self.heads:
             raise ValueError(f"ViTConfig: dim {self.dim} must be divisible by heads {self.heads}")
         if not -self.depth <= self.feature_layer < self.depth:
@@ -113,7 +114,8 @@ class ByteTokenizer:
         return [b + self.n_special for b in text.encode("utf-8")]
 
     def decode(self, ids) -> str:
-        return bytes(i - self.n_special for i in ids if self.n_special <= i < self.n_special + 256).decode("utf-8", "replace")
+        text = bytes(i - self.n_special for i in ids if self.n_special <= i < self.n_special + 256)
+        return text.decode("utf-8", "replace")
 
 
 class SentencePieceTokenizer:
@@ -157,11 +159,13 @@ def train_sentencepiece(lines, vocab_size: int, symbols=()) -> bytes:
     return buf.getvalue()
 
 
-PROMPT = "In: What action should the robot take to {}?\nOut:"  # OpenVLA's prompt (PurePromptBuilder, prismatic/models/backbones/llm/prompting)
+# OpenVLA's prompt (PurePromptBuilder, prismatic/models/backbones/llm/prompting)
+PROMPT = "In: What action should the robot take to {}?\nOut:"
 
 
 def prompt_ids(tokenizer, instruction: str, template: str = PROMPT) -> list[int]:
-    """[BOS] + "In: What action should the robot take to {instruction}?\\nOut: " as ids (OpenVLA's predict_action, modeling_prismatic.py).
+    """[BOS] + "In: What action should the robot take to {instruction}?\\nOut: " as ids (OpenVLA's predict_action,
+    modeling_prismatic.py).
 
     OpenVLA trains on the text "...\\nOut: " + action tokens; SentencePiece turns that trailing space into
     the lone-space token 29871 in front of the action ids. At inference OpenVLA's prompt ends at "Out:"
@@ -280,7 +284,8 @@ class ViT(nn.Module):
         super().__init__()
         self.config = c
         self.patch_embed = PatchEmbed(c)
-        self.pos_embed = nn.Parameter(nn.init.trunc_normal_(torch.empty(1, c.n_patches, c.dim), std=0.02))  # timm's init
+        pos_embed = torch.empty(1, c.n_patches, c.dim)
+        self.pos_embed = nn.Parameter(nn.init.trunc_normal_(pos_embed, std=0.02))  # timm's init
         self.cls_token = nn.Parameter(torch.zeros(1, 1, c.dim)) if c.class_token else None
         self.reg_token = nn.Parameter(torch.zeros(1, c.registers, c.dim)) if c.registers else None
         self.n_prefix = int(c.class_token) + c.registers
@@ -377,7 +382,7 @@ class LlamaAttention(nn.Module):
         self.v_proj = nn.Linear(c.hidden, c.kv_heads * hs, bias=False)
         self.o_proj = nn.Linear(c.heads * hs, c.hidden, bias=False)
 
-    def forward(self, x, cos, sin, mask, cache):  # x (B, T, C); mask (B, 1, T, S) bool, True = attend, or CAUSAL or None
+    def forward(self, x, cos, sin, mask, cache):  # x (B, T, C); mask (B, 1, T, S) bool (True = attend), CAUSAL, None
         B, T, C = x.shape
         hs = C // self.c.heads
         q = self.q_proj(x).view(B, T, self.c.heads, hs).transpose(1, 2)  # (B, nh, T, hs)
@@ -440,7 +445,10 @@ class Llama(nn.Module):
         tokens only, so a padded sample sees exactly the positions it would see alone.
         """
         B, T, _ = embeds.shape
-        valid = torch.ones(B, T, dtype=torch.bool, device=embeds.device) if attention_mask is None else attention_mask.bool()
+        if attention_mask is None:
+            valid = torch.ones(B, T, dtype=torch.bool, device=embeds.device)
+        else:
+            valid = attention_mask.bool()
         past = cache.valid if cache is not None and cache.valid is not None else valid[:, :0]
         all_valid = torch.cat([past, valid], dim=1)  # (B, S)
         position_ids = (all_valid.long().cumsum(1) - 1).clamp(min=0)[:, past.shape[1]:]  # (B, T)
@@ -457,7 +465,8 @@ class Llama(nn.Module):
             mask = (causal[None] & all_valid[:, None, :])[:, None]  # (B, 1, T, S)
         if cache is not None:
             cache.valid, cache.full = all_valid, full
-        cos, sin = rope_cos_sin(position_ids, self.config.hidden // self.config.heads, self.config.rope_theta, embeds.dtype)
+        c = self.config
+        cos, sin = rope_cos_sin(position_ids, c.hidden // c.heads, c.rope_theta, embeds.dtype)
         x = embeds
         for layer in self.layers:
             x = layer(x, cos, sin, mask, cache)
@@ -472,7 +481,8 @@ class Llama(nn.Module):
         path = Path(path)
         hf = loading.read_json(path / "config.json")
         config = llama_config_from_hf(hf, path / "config.json")
-        return loading.load_into(lambda: cls(config), loading.checkpoint_files(path), llama_key_table(""), dtype, device)
+        files = loading.checkpoint_files(path)
+        return loading.load_into(lambda: cls(config), files, llama_key_table(""), dtype, device)
 
 
 def llama_config_from_hf(hf: dict, where) -> LlamaConfig:
@@ -482,7 +492,8 @@ def llama_config_from_hf(hf: dict, where) -> LlamaConfig:
             raise loading.CheckpointError(f"{where}: missing '{key}' (expected a transformers Llama config)")
     rope = hf.get("rope_parameters") or hf.get("rope_scaling") or {}
     if rope.get("rope_type", "default") not in ("default", None):
-        raise loading.CheckpointError(f"{where}: rope scaling {rope.get('rope_type')!r} is not supported (plain RoPE only)")
+        raise loading.CheckpointError(f"{where}: rope scaling {rope.get('rope_type')!r} is not supported (plain RoPE "
+                                      "only)")
     unsupported = {"attention_bias": True, "mlp_bias": True}
     for key, bad in unsupported.items():
         if hf.get(key) == bad:
@@ -490,7 +501,8 @@ def llama_config_from_hf(hf: dict, where) -> LlamaConfig:
     if hf.get("hidden_act", "silu") != "silu":
         raise loading.CheckpointError(f"{where}: 'hidden_act' {hf['hidden_act']!r}, expected 'silu' (SwiGLU)")
     if hf.get("head_dim") not in (None, hf["hidden_size"] // hf["num_attention_heads"]):
-        raise loading.CheckpointError(f"{where}: 'head_dim' {hf['head_dim']} must equal hidden_size / num_attention_heads")
+        raise loading.CheckpointError(f"{where}: 'head_dim' {hf['head_dim']} must equal hidden_size / "
+                                      "num_attention_heads")
     return LlamaConfig(
         vocab_size=hf["vocab_size"], hidden=hf["hidden_size"], layers=hf["num_hidden_layers"],
         heads=hf["num_attention_heads"], kv_heads=hf.get("num_key_value_heads") or hf["num_attention_heads"],
@@ -500,8 +512,8 @@ def llama_config_from_hf(hf: dict, where) -> LlamaConfig:
 
 def llama_key_table(prefix: str) -> list[tuple[str, str | None]]:
     """transformers Llama key (under `prefix`) -> our name (`None` = dropped on purpose); `{}` is a layer index."""
-    layer = [f"self_attn.{p}_proj.weight" for p in "qkvo"] + [f"mlp.{p}_proj.weight" for p in ("gate", "up", "down")] + \
-            ["input_layernorm.weight", "post_attention_layernorm.weight"]
+    layer = ([f"self_attn.{p}_proj.weight" for p in "qkvo"] + [f"mlp.{p}_proj.weight" for p in ("gate", "up", "down")]
+             + ["input_layernorm.weight", "post_attention_layernorm.weight"])
     table = [(f"{prefix}model.embed_tokens.weight", "embed_tokens.weight"),
              (f"{prefix}model.norm.weight", "norm.weight"),
              (f"{prefix}lm_head.weight", "lm_head.weight"),
@@ -519,7 +531,8 @@ class LoRALinear(nn.Module):
         self.base = base
         self.scale = alpha / rank
         w = base.weight
-        self.lora_A = nn.Parameter(nn.init.normal_(torch.empty(rank, base.in_features, device=w.device, dtype=w.dtype), std=1 / rank))
+        A = torch.empty(rank, base.in_features, device=w.device, dtype=w.dtype)
+        self.lora_A = nn.Parameter(nn.init.normal_(A, std=1 / rank))
         self.lora_B = nn.Parameter(torch.zeros(base.out_features, rank, device=w.device, dtype=w.dtype))
         self.dropout = nn.Dropout(dropout)
 

@@ -181,7 +181,8 @@ def in_process_clock():
     return time.process_time if torch.get_num_threads() == 1 else time.perf_counter
 
 
-def paired(ours, baseline, rounds: int, warmup: int = 1, sync=None, clock=None, calls: int = 1) -> tuple[float, float, list]:
+def paired(ours, baseline, rounds: int, warmup: int = 1, sync=None, clock=None,
+           calls: int = 1) -> tuple[float, float, list]:
     """Time two callables interleaved -> (median ours s, median baseline s, [baseline / ours per round]).
 
     A round runs both `calls` times, one call of each in turn, alternating which goes first, so drift (thermal,
@@ -214,7 +215,8 @@ def row(name, ours, baseline, unit, ratio, ratio_is, hw, target=None, note="") -
     interquartile range lies on the target's side: a median inside the noise could flip on a rerun."""
     iqr = None
     if isinstance(ratio, (list, tuple)):
-        iqr = statistics.quantiles(ratio, n=4, method="inclusive")[::2] if len(ratio) > 1 else [ratio[0]] * 2  # [q1, q3]
+        # [q1, q3]
+        iqr = statistics.quantiles(ratio, n=4, method="inclusive")[::2] if len(ratio) > 1 else [ratio[0]] * 2
         ratio = statistics.median(ratio)
     met = None
     if target is not None and ratio is not None:
@@ -549,7 +551,8 @@ def load_peak_rss_ratio(sizes: Sizes, hw: dict) -> list:
             raw.append(read_files_raw(files))  # also leaves the shards in the page cache for both sides
             runs.append(run_json([sys.executable, "-c", LOAD_CHILD, str(path)], ROOT, env, "the load child")[1])
     if runs[0]["first"]["dtypes"] != ["torch.bfloat16"]:
-        raise AssertionError(f"load_peak_rss_ratio: loaded dtypes {runs[0]['first']['dtypes']}, expected bf16 as stored")
+        raise AssertionError(f"load_peak_rss_ratio: loaded dtypes {runs[0]['first']['dtypes']}, expected bf16 as "
+                             "stored")
 
     def median(run, key):
         return statistics.median(r[run][key] for r in runs)
@@ -560,7 +563,8 @@ def load_peak_rss_ratio(sizes: Sizes, hw: dict) -> list:
     gb, raw_s = disk / 1e9, statistics.median(raw)
     source = runs[0]["first"]["peak_source"]
     return [row("load_peak_rss_ratio/from_pretrained", grown("first", "peak_kB") / 1e9, gb, "GB",
-                grown("first", "peak_kB") / disk, "peak RSS / disk size", hw["cpu-wall"], TARGETS["load_peak_rss_ratio"],
+                grown("first", "peak_kB") / disk, "peak RSS / disk size", hw["cpu-wall"],
+                TARGETS["load_peak_rss_ratio"],
                 f"fresh process, 1 thread (torch + metavla imported, nothing built); {len(files)} shards, "
                 f"{gb:.2f} GB bf16 on disk; resident after {grown('first', 'after_kB') / disk:.2f} x disk; "
                 f"peak from {source}"),
@@ -629,7 +633,8 @@ def worker_scaling(sizes: Sizes, hw: dict) -> list:
                        "--results", str(Path(d) / f"{key.replace(' ', '_')}_r{r}.jsonl"), "--json"]
                 wall, summary = run_json(cmd, d, env)
                 if summary["errors"]:
-                    raise RuntimeError(f"evaluate.py --workers {workers}: {summary['errors']} episodes ended in an error")
+                    raise RuntimeError(f"evaluate.py --workers {workers}: {summary['errors']} episodes ended in an "
+                                       "error")
                 walls[key].append(wall)
     median = {k: statistics.median(v) for k, v in walls.items()}
     work = (f"{TOY_SUITE}, {10 * sizes.eval_trials} episodes x {sizes.eval_max_steps} steps, tiny policy, "
@@ -713,7 +718,8 @@ def train_py_throughput(sizes: Sizes, hw: dict) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-train-") as d:
         for key, env in (("default", None), ("one thread", ONE_THREAD)):
             cmd = [sys.executable, str(ROOT / "train.py"), "--tiny", "--max-steps", str(sizes.train_py_steps),
-                   "--vision-steps", "0", "--ground-steps", "0", "--eval-trials", "0", "--out", str(Path(d) / key.replace(" ", "_")), "--json"]
+                   "--vision-steps", "0", "--ground-steps", "0", "--eval-trials", "0",
+                   "--out", str(Path(d) / key.replace(" ", "_")), "--json"]
             _, summary = run_json(cmd, ROOT, env)
             rates[key] = summary["steps"] * batch / summary["seconds"]
     return row(name, rates["default"], rates["one thread"], "samples/s", rates["default"] / rates["one thread"],
@@ -904,7 +910,8 @@ def parse_args(argv=None):
     p.add_argument("--only", help="NAME[,NAME]: run these sections only; one of " + ", ".join(SECTIONS))
     p.add_argument("--quick", action="store_true", help="small sizes and few repeats (under a minute, for tests)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
-    p.add_argument("--threads", type=int, default=THREADS, help=f"torch threads for in-process timings (default {THREADS})")
+    p.add_argument("--threads", type=int, default=THREADS,
+                   help=f"torch threads for in-process timings (default {THREADS})")
     args = p.parse_args(argv)
     args.sections = list(SECTIONS)
     if args.only:

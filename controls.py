@@ -2,7 +2,7 @@
 
     python controls.py --world hidden-embodiment      # 5 rows x seeds 7, 8, 9 into runs/controls/hidden-embodiment
     python controls.py --world hidden-goal
-    python controls.py --world hidden-goal --seeds 7 --rows sft,metavla --max-steps 200   # reduced (train.py flags pass on)
+    python controls.py --world hidden-goal --seeds 7 --rows sft,metavla --max-steps 200  # reduced (a train.py flag)
 
 The worlds (toy_controls.py) vary toy_goal so that the frame and the instruction leave one fact open (the arm's
 remounted axes, or each object's destination) and the window's demonstrations close it. Each row is
@@ -95,7 +95,8 @@ def parse_args(argv=None):
         try:
             train.parse_args(run_argv(args, name, args.seeds[0], args.out / "check", train_flags))
         except SystemExit:
-            raise ControlsError(f"train.py refuses the flags {' '.join(train_flags)} (see python train.py --help)") from None
+            raise ControlsError(f"train.py refuses the flags {' '.join(train_flags)} (see python train.py "
+                                "--help)") from None
         except train.TrainError as e:
             raise ControlsError(f"row {name}: {e}") from None
     return args, train_flags
@@ -238,7 +239,8 @@ def run_table(args, train_flags) -> list:
             line = done[(name, seed)]
             if add_evaluations(args, line, where):
                 table1.write_results(results_path, done)
-            if args.world == "hidden-goal" and line["recipe"] != "sft" and name != "metavla-np" and "attention" not in line:
+            if (args.world == "hidden-goal" and line["recipe"] != "sft" and name != "metavla-np"
+                    and "attention" not in line):
                 line["attention"] = attention_share(line)
                 table1.write_results(results_path, done)
             if args.world == "hidden-embodiment" and name == "metavla-stochastic" and "probe" not in line:
@@ -264,8 +266,8 @@ def markdown(args, lines: list) -> str:
         text.append(f"| {ROWS[name][0]} | " + " | ".join(cells) + " |")
     seeds = sorted({line["seed"] for line in lines})
     hours = sum(line["wall_seconds"] for line in lines) / 3600
-    text += ["", f"Closed-loop success in %, mean over seeds {', '.join(map(str, seeds))} (min-max); {args.trials} trials "
-                 f"per task and fact; {lines[0]['steps']} steps per run; {hours:.1f} h of training."]
+    text += ["", f"Closed-loop success in %, mean over seeds {', '.join(map(str, seeds))} (min-max); {args.trials} "
+                 f"trials per task and fact; {lines[0]['steps']} steps per run; {hours:.1f} h of training."]
     inside = [line for line in lines if "attention" in line or "probe" in line]
     if inside:
         text += ["", "| row | seed | measured |", "| --- | --- | --- |"]

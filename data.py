@@ -611,7 +611,8 @@ def _toy_demo(record: dict) -> dict:
             "rewards": rewards, "dones": rewards.copy()}
 
 
-def make_toy_demos(out_dir, n_per_task: int = toy_world.TOY_DEMOS_PER_TASK, aux: bool = True, progress: bool = True) -> None:
+def make_toy_demos(out_dir, n_per_task: int = toy_world.TOY_DEMOS_PER_TASK, aux: bool = True,
+                   progress: bool = True) -> None:
     """Expert demos of every toy task as LIBERO-layout HDF5: out_dir/<suite>/<task>_demo.hdf5 and
     out_dir/toy_aux/<task>_demo.hdf5. Demo layouts are fresh random ones (seeded per task), not the 50
     evaluation initial states, as in LIBERO."""
@@ -622,7 +623,8 @@ def make_toy_demos(out_dir, n_per_task: int = toy_world.TOY_DEMOS_PER_TASK, aux:
     bar = tqdm(total=len(tasks) * n_per_task, desc="toy demos", unit="demo", disable=not progress)
     for task in tasks:
         env = toy_world.ToyEnv(task, toy_world.TOY_IMAGE_SIZE)
-        expert = toy_world.ToyExpert(toy_world.DEMO_NOISE, toy_world.task_seed(task, "expert"), toy_world.DEMO_GRIP_FLIP)
+        expert = toy_world.ToyExpert(toy_world.DEMO_NOISE, toy_world.task_seed(task, "expert"),
+                                     toy_world.DEMO_GRIP_FLIP)
         rng = np.random.default_rng(toy_world.task_seed(task, "demo"))
         demos = []
         for _ in range(n_per_task):
@@ -635,7 +637,8 @@ def make_toy_demos(out_dir, n_per_task: int = toy_world.TOY_DEMOS_PER_TASK, aux:
         folder = Path(out_dir) / task.suite
         folder.mkdir(parents=True, exist_ok=True)
         env_args = {"type": 1, "env_name": TOY_ENV_NAME, "problem_name": task.name, "bddl_file": task.bddl_file,
-                    "env_kwargs": {"camera_heights": toy_world.TOY_IMAGE_SIZE, "camera_widths": toy_world.TOY_IMAGE_SIZE}}
+                    "env_kwargs": {"camera_heights": toy_world.TOY_IMAGE_SIZE,
+                                   "camera_widths": toy_world.TOY_IMAGE_SIZE}}
         problem_info = {"problem_name": task.name, "domain_name": "toy_world", "language_instruction": task.language}
         write_libero_hdf5(folder / f"{task.name}_demo.hdf5", demos, problem_info, env_args,
                           f"{task.problem_folder}/{task.bddl_file}")

@@ -309,7 +309,8 @@ class VLAPolicy:
             raise EvalError(f"{checkpoint}: action_dim {self.model.config.action_dim}, the target suites act in 7-D")
         if (mar == "off" or context != "trained") and self.model.mar is None:
             flag = "--mar off" if mar == "off" else f"--context {context}"
-            raise EvalError(f"{flag}: {checkpoint} has no MAR (an SFT checkpoint), so there is no context to take apart")
+            raise EvalError(f"{flag}: {checkpoint} has no MAR (an SFT checkpoint), so there is no context to take "
+                            "apart")
         if memory_world != "toy" and self.model.mar is not None:  # a toy_controls world: the memory under its fact
             import run_data
             import toy_controls
@@ -773,7 +774,8 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog="evaluate.py", description="Roll out a policy in the toy world or in LIBERO; print success rates.")
+    p = OneLineParser(prog="evaluate.py",
+                      description="Roll out a policy in the toy world or in LIBERO; print success rates.")
     a = p.add_argument
     a("--checkpoint", metavar="DIR", help="checkpoint directory (ours or an OpenVLA HF directory), or hf:org/name "
                                           "to download it from the Hugging Face hub (only the hf: prefix downloads)")
@@ -890,7 +892,8 @@ def evaluate(argv=None) -> dict:
         check_results_path(Path(args.results))
     suites = parse_suites(args.suite)
     if args.data and args.context != "redraw":
-        raise EvalError(f"--data {args.data}: only --context redraw reads data (the memory is the checkpoint's otherwise)")
+        raise EvalError(f"--data {args.data}: only --context redraw reads data (the memory is the checkpoint's "
+                        "otherwise)")
     if args.policy == "expert" and (args.mar != "on" or args.context != "trained"):
         raise EvalError("--mar and --context take apart a checkpoint's MAR; --policy expert has none")
     world, memory_world = check_world_flags(args, suites)

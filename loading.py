@@ -64,7 +64,8 @@ def read_jsonl(path: Path, error=None) -> list:
             try:
                 rows.append(json.loads(line))
             except json.JSONDecodeError:
-                raise (error or CheckpointError)(f"{path}: line {n} is not JSON (expected one JSON object per line)") from None
+                raise (error or CheckpointError)(f"{path}: line {n} is not JSON (expected one JSON object per "
+                                                 "line)") from None
     return rows
 
 
@@ -244,7 +245,8 @@ def load_into(build, files: list[Path], table, dtype, device) -> nn.Module:
         with open(file, "rb") as f:
             for key, info in header.items():
                 if weight_map is not None and weight_map.get(key) != file.name:
-                    raise CheckpointError(f"{file.name}: holds key '{key}', which {INDEX_FILE} puts in {weight_map.get(key)}")
+                    raise CheckpointError(f"{file.name}: holds key '{key}', which {INDEX_FILE} puts in "
+                                          f"{weight_map.get(key)}")
                 seen.add(key)
                 name, matched = (key, key in params) if rules is None else map_key(rules, key)
                 if name is None and matched:
@@ -253,7 +255,8 @@ def load_into(build, files: list[Path], table, dtype, device) -> nn.Module:
                     raise CheckpointError(f"{file.name}: unexpected key '{key}' (no such parameter in the model)")
                 want = tuple(params[name].shape)
                 if tuple(info["shape"]) != want:
-                    raise CheckpointError(f"{file.name}: key '{key}' has shape {tuple(info['shape'])}, the model expects {want}")
+                    raise CheckpointError(f"{file.name}: key '{key}' has shape {tuple(info['shape'])}, the model "
+                                          f"expects {want}")
                 t = check_finite(read_tensor(f, info, start), file, key)
                 t = t.to(device=device, dtype=dtype if t.is_floating_point() else t.dtype)
                 _assign(model, name, t)
@@ -389,7 +392,8 @@ def resolve_path(path) -> Path:
     if p.exists():
         raise CheckpointError(f"{p}: expected a checkpoint directory, found a file")
     looks_like_hub = re.fullmatch(HUB_ID, text) and not text.startswith(".")
-    raise CheckpointError(f"{p}: no such directory" + (f" (a hub model is written hf:{text})" if looks_like_hub else ""))
+    hint = f" (a hub model is written hf:{text})" if looks_like_hub else ""
+    raise CheckpointError(f"{p}: no such directory{hint}")
 
 
 def run_directory_hint(path) -> str:

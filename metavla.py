@@ -92,19 +92,23 @@ class MetaVLAConfig:
         if not self.towers:
             raise ValueError("MetaVLAConfig: at least one vision tower is needed")
         if len({(t.image_size, t.patch_size) for t in self.towers}) != 1:
-            raise ValueError("MetaVLAConfig: fused towers must share image_size and patch_size (their patches are concatenated)")
+            raise ValueError("MetaVLAConfig: fused towers must share image_size and patch_size (their patches are "
+                             "concatenated)")
         if self.tokenizer not in ("byte", "sentencepiece"):
             raise ValueError(f"MetaVLAConfig: tokenizer must be 'byte' or 'sentencepiece', got {self.tokenizer!r}")
         if self.base_vocab > self.llm.vocab_size:
-            raise ValueError(f"MetaVLAConfig: base_vocab {self.base_vocab} exceeds the embedding rows {self.llm.vocab_size}")
+            raise ValueError(f"MetaVLAConfig: base_vocab {self.base_vocab} exceeds the embedding rows "
+                             f"{self.llm.vocab_size}")
         if self.n_bins >= self.base_vocab:
             raise ValueError(f"MetaVLAConfig: {self.n_bins} action bins do not fit below base_vocab {self.base_vocab}")
         if self.mar_y_width < self.action_dim:
-            raise ValueError(f"MetaVLAConfig: mar_y_width {self.mar_y_width} is smaller than action_dim {self.action_dim}")
+            raise ValueError(f"MetaVLAConfig: mar_y_width {self.mar_y_width} is smaller than action_dim "
+                             f"{self.action_dim}")
         if self.plan_tokens < 0:
             raise ValueError(f"MetaVLAConfig: plan_tokens must be 0 (none) or more, got {self.plan_tokens}")
         if self.mar_reading not in MAR_READINGS:
-            raise ValueError(f"MetaVLAConfig: mar_reading must be one of {', '.join(MAR_READINGS)}, got {self.mar_reading!r}")
+            raise ValueError(f"MetaVLAConfig: mar_reading must be one of {', '.join(MAR_READINGS)}, got "
+                             f"{self.mar_reading!r}")
 
     @property
     def decoded_tokens(self) -> int:
@@ -143,7 +147,8 @@ class MetaVLAConfig:
             text = dict(tokenizer="byte", base_vocab=ByteTokenizer.vocab_size, bos_id=ByteTokenizer.bos_id,
                         eos_id=ByteTokenizer.eos_id, pad_id=ByteTokenizer.pad_id)
         else:  # Llama-2's special ids (train_sentencepiece)
-            text = dict(tokenizer="sentencepiece", base_vocab=text_vocab + 256, bos_id=1, eos_id=2, pad_id=text_vocab + 256)
+            text = dict(tokenizer="sentencepiece", base_vocab=text_vocab + 256, bos_id=1, eos_id=2,
+                        pad_id=text_vocab + 256)
         rows = -(-(text["base_vocab"] + 1) // 64) * 64  # embedding rows padded to a multiple of 64, as OpenVLA pads
         # 8 heads of 16 rather than 4 of 32: the lower L1 of the two at toy scale (docs/tiny_run.md).
         llm = LlamaConfig(vocab_size=rows, hidden=128, layers=3, heads=8, kv_heads=4, intermediate=256, rms_eps=1e-5)
@@ -386,7 +391,8 @@ class MetaVLA(nn.Module):
                 out.logits = out.logits + mar_bias_at(bias, query, *grid)  # (B, 1) rows by (1, T') positions
         if full_labels is None:
             return out
-        out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = vla_metrics(self, h, out.logits, full_labels, bias, query)
+        metrics = vla_metrics(self, h, out.logits, full_labels, bias, query)
+        out.ce, out.action_accuracy, out.l1_loss, out.plan_ce = metrics
         # eq. (2) per token: -ELBO / N_y = (sum of -log p(y_T | x_T, r_T, z) + KL) / N_y, N_y the batch's action
         # labels (B x 7 actions and EOS): one KL for the batch (one target set, one z), divided as the NLL is.
         # The plan tokens' CE is the toy curriculum's own term (toy_curriculum.py, "Plans"), beside eq. (2).

@@ -49,7 +49,8 @@ def _all_shapes(files) -> dict:
 
 def _tower_config(timm_id: str, prefix: str, shapes: dict, image_size: int, where):
     if timm_id not in TIMM_FAMILIES:
-        raise loading.CheckpointError(f"{where}: timm_model_ids entry {timm_id!r} is unknown; known: {sorted(TIMM_FAMILIES)}")
+        raise loading.CheckpointError(f"{where}: timm_model_ids entry {timm_id!r} is unknown; known: "
+                                      f"{sorted(TIMM_FAMILIES)}")
     fam = TIMM_FAMILIES[timm_id]
     need = [f"{prefix}pos_embed", f"{prefix}patch_embed.proj.weight", f"{prefix}blocks.0.mlp.fc1.weight"]
     for key in need:
@@ -67,7 +68,8 @@ def _tower_config(timm_id: str, prefix: str, shapes: dict, image_size: int, wher
 
 def vit_key_table(src: str, dst: str, tower, layer_scale: str = "scale_factor") -> list:
     """A timm ViT's keys under `src` -> our tower under `dst`. timm names LayerScale's parameter `gamma`;
-    OpenVLA's converter renamed it `scale_factor` (vla-scripts/extern/convert_openvla_weights_to_hf.py), which is also our name."""
+    OpenVLA's converter renamed it `scale_factor` (vla-scripts/extern/convert_openvla_weights_to_hf.py), which is
+    also our name."""
     block = [k.replace("scale_factor", layer_scale) for k in VIT_BLOCK_KEYS]
     table = [(f"{src}{k}", f"{dst}{k}") for k in ("cls_token", "reg_token", "pos_embed",
                                                   "patch_embed.proj.weight", "patch_embed.proj.bias")]
@@ -130,7 +132,8 @@ def openvla_text_config(cfg: dict, shapes: dict, where) -> dict:
     heads = LLM_BACKBONE_HEADS.get(cfg.get("llm_backbone_id"))
     if heads is not None and text.get("num_attention_heads", heads) != heads:
         warnings.warn(f"{where}: text_config 'num_attention_heads' is {text['num_attention_heads']}, llm_backbone_id "
-                      f"{cfg['llm_backbone_id']!r} has {heads}; using text_config's, as OpenVLAConfig does", stacklevel=2)
+                      f"{cfg['llm_backbone_id']!r} has {heads}; using text_config's, as OpenVLAConfig does",
+                      stacklevel=2)
     if heads is not None:
         text.setdefault("num_attention_heads", heads)
     return {**LLAMA_CONFIG_DEFAULTS, **text}

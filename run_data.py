@@ -70,7 +70,8 @@ class TrainConfig:
     plan_tokens: int = 0  # toy world only: before each action the decoder names its plan,
     # toy_curriculum.PLAN_LAYOUTS[n] (5: gripper x, y, the kind of object it heads for, that object's x, y); 0 = the
     # action alone, as OpenVLA
-    filter_noops: bool = False  # drop OpenVLA's no-op actions while reading the in-domain suites (OpenVLA regenerate_libero_dataset.py)
+    # drop OpenVLA's no-op actions while reading the in-domain suites (OpenVLA regenerate_libero_dataset.py)
+    filter_noops: bool = False
     # a toy world where only the context tells the right action (toy_controls.WORLDS): hidden-embodiment,
     # hidden-goal; its targets are the varied toy_goal alone. "toy": the toy suites as they are
     world: str = "toy"
@@ -106,10 +107,11 @@ class TrainConfig:
             raise ValueError(f"--eval-trials must be 0 (none) to {toy_world.N_INIT_STATES} (the toy tasks' initial "
                              f"states), got {self.eval_trials}")
         if self.eval_every < 0 or not 1 <= self.curve_trials <= toy_world.N_INIT_STATES:
-            raise ValueError(f"--eval-every must be 0 (none) or more and --curve-trials 1 to {toy_world.N_INIT_STATES}, "
-                             f"got {self.eval_every} and {self.curve_trials}")
+            raise ValueError(f"--eval-every must be 0 (none) or more and --curve-trials 1 to "
+                             f"{toy_world.N_INIT_STATES}, got {self.eval_every} and {self.curve_trials}")
         if self.target_sampling not in ("", *data.TARGET_SAMPLING):
-            raise ValueError(f"--target-sampling must be one of {', '.join(data.TARGET_SAMPLING)}, got {self.target_sampling!r}")
+            raise ValueError(f"--target-sampling must be one of {', '.join(data.TARGET_SAMPLING)}, got "
+                             f"{self.target_sampling!r}")
         if self.full_data and self.uses_mar:
             raise ValueError(f"--full-data is for --recipe sft: {self.recipe} holds out its context split by design")
         if self.plan_tokens not in (0, *toy_curriculum.PLAN_LAYOUTS):
@@ -117,10 +119,12 @@ class TrainConfig:
                 f"{n} ({what})" for n, what in toy_curriculum.PLAN_LAYOUTS.items())
                              + f"; got {self.plan_tokens}")
         if self.plan_tokens and self.ground_steps:
-            raise ValueError(f"--ground-steps {self.ground_steps} with --plan-tokens {self.plan_tokens}: stage 1 asks what the "
-                             "plan tokens already answer at every VLA step; pass --ground-steps 0 (or --plan-tokens 0)")
+            raise ValueError(f"--ground-steps {self.ground_steps} with --plan-tokens {self.plan_tokens}: stage 1 asks "
+                             "what the plan tokens already answer at every VLA step; pass --ground-steps 0 (or "
+                             "--plan-tokens 0)")
         if self.vision_steps < 0 or self.ground_steps < 0:
-            raise ValueError(f"--vision-steps and --ground-steps must be 0 or more, got {self.vision_steps}, {self.ground_steps}")
+            raise ValueError(f"--vision-steps and --ground-steps must be 0 or more, got {self.vision_steps}, "
+                             f"{self.ground_steps}")
         if not 0.0 <= self.cooldown <= 1.0:
             raise ValueError(f"--cooldown must be a share of the steps in [0, 1], got {self.cooldown}")
         if not 0.0 < self.context_fraction < 1.0:
@@ -167,8 +171,10 @@ def load_suites(cfg: TrainConfig, tiny: bool):
             raise TrainError(f"{root}/: {what}, this code makes toy-world version {toy_world.TOY_WORLD_VERSION}: "
                              f"delete the folder (a cache) or run python data.py --make-toy {root}")
     if not root.is_dir():
-        raise TrainError(f"--data {root}: no such directory (expected one sub-directory of *_demo.hdf5 files per suite)")
-    suite_dirs = sorted(d for d in root.iterdir() if d.is_dir() and d.name != toy_world.TOY_AUX and any(d.glob("*.hdf5")))
+        raise TrainError(f"--data {root}: no such directory (expected one sub-directory of *_demo.hdf5 files per "
+                         "suite)")
+    suite_dirs = sorted(d for d in root.iterdir()
+                        if d.is_dir() and d.name != toy_world.TOY_AUX and any(d.glob("*.hdf5")))
     if not suite_dirs:
         raise TrainError(f"--data {root}: no suite directories with *_demo.hdf5 files inside")
     suites = {d.name: data.LiberoSuite(d, filter_noops=cfg.filter_noops) for d in suite_dirs}
@@ -178,7 +184,8 @@ def load_suites(cfg: TrainConfig, tiny: bool):
     if cfg.aux_data:  # real auxiliary data: every LeRobot folder or *_demo.hdf5 file in the directory joins
         aux_root = Path(cfg.aux_data)
         if not aux_root.is_dir():
-            raise TrainError(f"--aux-data {aux_root}: no such directory (expected LeRobot v2 folders or *_demo.hdf5 files)")
+            raise TrainError(f"--aux-data {aux_root}: no such directory (expected LeRobot v2 folders or *_demo.hdf5 "
+                             "files)")
         for entry in sorted(aux_root.iterdir()):
             if (entry / "meta" / "info.json").exists():
                 aux[entry.name] = data.LeRobotDataset(entry)
@@ -258,7 +265,8 @@ def refresh_context(model: mv.MetaVLA, bank, plans: dict | None = None, chunk: i
     be encoded again."""
     before = bank.state_dict()
     batch = bank.draw()
-    frame_plans = toy_curriculum.batch_plans(plans, batch) if model.config.mar_sets > 1 else None  # read once: the prompt alone
+    # the per-position reading gives the frames their plans as input; read once, the prompt alone
+    frame_plans = toy_curriculum.batch_plans(plans, batch) if model.config.mar_sets > 1 else None
     was_training = model.training
     model.eval()
     x_C = torch.cat([model.context_features(batch.images[i:i + chunk], batch.instructions[i:i + chunk],

@@ -71,8 +71,9 @@ def parse_args(argv=None):
     p.add_argument("--seeds", default=SEEDS, help=f"comma-separated training seeds (default {SEEDS})")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows (default all: {', '.join(ROWS)})")
     p.add_argument("--out", default="runs/table1", help="the table's directory (default runs/table1)")
-    p.add_argument("--curve-points", type=int, default=4, help=f"closed-loop evaluations of the rows {', '.join(CURVE_ROWS)} "
-                   "at this many evenly spaced steps, the last at the end (default 4)")
+    p.add_argument("--curve-points", type=int, default=4,
+                   help=f"closed-loop evaluations of the rows {', '.join(CURVE_ROWS)} at this many evenly spaced "
+                        "steps, the last at the end (default 4)")
     p.add_argument("--curve-trials", type=int, default=2, help="trials per task at each of those points (default 2)")
     args, train_flags = p.parse_known_args(argv)
     try:
@@ -94,7 +95,8 @@ def parse_args(argv=None):
         try:
             train.parse_args(run_argv(args, name, args.seeds[0], Path(args.out) / "check", train_flags))
         except SystemExit:
-            raise TableError(f"train.py refuses the flags {' '.join(train_flags)} (see python train.py --help)") from None
+            raise TableError(f"train.py refuses the flags {' '.join(train_flags)} (see python train.py "
+                             "--help)") from None
         except train.TrainError as e:
             raise TableError(f"row {name}: {e}") from None
     return args, train_flags
@@ -162,7 +164,8 @@ def add_curve(args, line: dict, where: Path, train_flags) -> bool:
     rerun = where / "curve-run"
     print(f"table1: {line['row']}, seed {line['seed']}: trained again for success against steps", file=sys.stderr)
     vision_from = Path(line["vision_from"]) if line.get("vision_from") else None
-    train_run([*run_argv(args, line["row"], line["seed"], rerun, train_flags, vision_from), "--eval-trials", "0"], rerun)
+    train_run([*run_argv(args, line["row"], line["seed"], rerun, train_flags, vision_from), "--eval-trials", "0"],
+              rerun)
     line["curve"] = loading.read_jsonl(rerun / train.CURVE, TableError)
     line["curve_run_same_weights"] = same_weights(Path(line["checkpoint"]), rerun / "checkpoint")
     return True
@@ -246,7 +249,8 @@ def markdown(lines: list) -> str:
         cells = []
         for key in head[1:]:
             v = [100 * x for x in columns[key]]
-            cells.append("" if not v else f"{statistics.mean(v):.1f}" + (f" ({min(v):.0f}-{max(v):.0f})" if len(v) > 1 else ""))
+            spread = f" ({min(v):.0f}-{max(v):.0f})" if len(v) > 1 else ""
+            cells.append("" if not v else f"{statistics.mean(v):.1f}{spread}")
         text.append(f"| {label} | " + " | ".join(cells) + " |")
     hours = sum(line["wall_seconds"] for line in lines) / 3600
     text.append("")
@@ -495,7 +499,8 @@ def attention_chart(measured: list, png: Path) -> None:
     ax.set_ylabel("share of the attention (%)")
     ax.set_title("Where the attention goes, by group: spread evenly (each group's share of the pairs), at step 0, "
                  "trained (mean over seeds)", fontsize=9)
-    fig.suptitle(f"What MAR attends to ({shown['row']}, seed {shown['seed']} above; every MetaVLA row below)", fontsize=10)
+    fig.suptitle(f"What MAR attends to ({shown['row']}, seed {shown['seed']} above; every MetaVLA row below)",
+                 fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     fig.savefig(png, dpi=110)
     plt.close(fig)

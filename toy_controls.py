@@ -190,8 +190,8 @@ class WorldTargetBank:
 
     def load_state_dict(self, state: dict) -> None:
         if (state.get("seed"), state.get("world")) != (self.seed, self.world):
-            raise data.DataError(f"target bank state for seed, world {state.get('seed'), state.get('world')}, this bank "
-                                 f"has {self.seed, self.world}")
+            raise data.DataError(f"target bank state for seed, world {state.get('seed'), state.get('world')}, this "
+                                 f"bank has {self.seed, self.world}")
         self.batches = state["batches"]
         self.frames.load_state_dict(state["frames"])
 

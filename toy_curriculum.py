@@ -127,9 +127,9 @@ def require_toy(suites: dict, flag: str) -> dict:
     for name in suites:
         suite = toy_world.TOY_AUX if name in aux_tasks else name
         if suite not in toy_world.SUITES or name == toy_world.TOY_AUX:
-            raise CurriculumError(f"{flag}: {name} is not a toy-world dataset; stages 0 and 1 and the plan tokens learn from "
-                             "toy-world states (real models come pre-trained and emit actions alone: use --vision-steps 0 "
-                             "--plan-tokens 0)")
+            raise CurriculumError(f"{flag}: {name} is not a toy-world dataset; stages 0 and 1 and the plan tokens "
+                                  "learn from toy-world states (real models come pre-trained and emit actions alone: "
+                                  "use --vision-steps 0 --plan-tokens 0)")
         found[name] = suite
     return found
 
@@ -157,10 +157,11 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg, show: bool) -> dict:
     """Stage 0: `cfg.vision_steps` AdamW steps (the VLA's --lr) on the per-patch targets of random frames of the
     target suites, preprocessed as at evaluation. -> the last 50 steps' mean position errors, in frame pixels."""
     if len(model.towers) != 1:
-        raise CurriculumError(f"--vision-steps: stage 0 pre-trains a single tower (the tiny model's), not {len(model.towers)}")
+        raise CurriculumError(f"--vision-steps: stage 0 pre-trains a single tower (the tiny model's), not "
+                              f"{len(model.towers)}")
     samples, kinds = vision_samples(suites)
     c, frame = model.config, next(iter(suites.values())).image_shape[0]
-    box = data.crop_boxes(1, train=False)[0].tolist() if c.center_crop else (0.0, 0.0, 1.0, 1.0)  # the evaluation-time crop
+    box = data.crop_boxes(1, train=False)[0].tolist() if c.center_crop else (0.0, 0.0, 1.0, 1.0)  # evaluation's crop
     # Slots: the gripper and each kind these suites' scenes hold. Slots that are never present would only dilute
     # the presence loss (BCE is a mean over slots): of all 31 slots, toy_goal's 6 would carry a fifth of it.
     slots = [0] + [1 + k for k in sorted(kinds)]
@@ -179,7 +180,8 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg, show: bool) -> dict:
             world.set_state(state)
             present, xy, look = toy_world.patch_targets(world, frame, grid, box)
             targets.append((present[:, slots], xy[:, slots], look))
-        present, xy, look = (torch.as_tensor(np.stack(t)).to(device) for t in zip(*targets))  # (B, P, K) (B, P, K, 2) (B, P)
+        # present (B, P, K), xy (B, P, K, 2), look (B, P)
+        present, xy, look = (torch.as_tensor(np.stack(t)).to(device) for t in zip(*targets))
         out = head(model.patch_features(model.preprocess(images)))  # (B, P, 3K + 3)
         logits, xy_hat, look_logits = out[..., :K], out[..., K:3 * K].unflatten(-1, (K, 2)), out[..., 3 * K:]
         err = (xy_hat - xy).abs() * present[..., None]  # (B, P, K, 2), only where a thing is
@@ -194,8 +196,9 @@ def pretrain_vision(model: mv.MetaVLA, suites: dict, cfg, show: bool) -> dict:
                 + F.cross_entropy(look_logits.flatten(0, 1), look.flatten(), ignore_index=mv.IGNORE_INDEX))
         found = present.gather(1, logits.detach().argmax(1, keepdim=True)).squeeze(1)[shown]  # argmax patch right?
         pixels = err.detach() * frame  # table units -> frame px, mean per axis below
-        return loss, (loss.item(), found.mean().item(), pixels[..., 0, :].sum().item() / (2 * present[..., 0].sum().item()),
-                      pixels[..., 1:, :].sum().item() / (2 * present[..., 1:].sum().item()))
+        gripper_px = pixels[..., 0, :].sum().item() / (2 * present[..., 0].sum().item())
+        object_px = pixels[..., 1:, :].sum().item() / (2 * present[..., 1:].sum().item())
+        return loss, (loss.item(), found.mean().item(), gripper_px, object_px)
 
     def after(i, figures, lr, bar):
         window.append(figures)
@@ -232,7 +235,8 @@ PLAN_LAYOUTS = {2: "target x, y", 4: "gripper x, y, target x, y", 5: "gripper x,
 
 
 def kind_piece(name: str) -> str:
-    """A toy object kind's name as the one word piece the tiny tokenizer makes of it: 'red box' -> '\u2581red\u2581box'."""
+    """A toy object kind's name as the one word piece the tiny tokenizer makes of it: 'red box' ->
+    '\u2581red\u2581box'."""
     return "\u2581" + name.replace(" ", "\u2581")
 
 
@@ -272,8 +276,9 @@ def plan_ids(model: mv.MetaVLA, plans: Plans, n: int) -> np.ndarray:  # -> (N, n
     sp = getattr(model.tokenizer, "sp", None)  # SentencePiece; a byte tokenizer has no word pieces
     pieces = np.array([sp.piece_to_id(name) for name in names]) if sp else None
     if pieces is None or np.any(pieces == sp.unk_id()):
-        raise CurriculumError("--plan-tokens 5 names object kinds by the tiny tokenizer's word pieces (toy_curriculum.text_tokenizer), "
-                         "which this model's tokenizer lacks; use --plan-tokens 4")
+        raise CurriculumError("--plan-tokens 5 names object kinds by the tiny tokenizer's word pieces "
+                              "(toy_curriculum.text_tokenizer), which this model's tokenizer lacks; use "
+                              "--plan-tokens 4")
     return np.concatenate([bins(plans.gripper), pieces[plans.kind][:, None], bins(plans.target)], axis=1)
 
 
@@ -360,16 +365,17 @@ def before_training(model: mv.MetaVLA, cfg, targets: dict, show: bool) -> tuple[
     elif cfg.vision_steps:
         stages = pretrain_vision(model, targets, cfg, show=show)
         if show:
-            print(f"stage 0: {cfg.vision_steps} vision steps in {stages['vision_seconds']:.0f} s; the tower finds the patch "
-                  f"of {stages['vision_found']:.0%} of the things shown and places the gripper within "
-                  f"{stages['vision_gripper_px']} px, objects within {stages['vision_object_px']} px (mean error per axis)",
-                  file=sys.stderr)
+            print(f"stage 0: {cfg.vision_steps} vision steps in {stages['vision_seconds']:.0f} s; the tower finds the "
+                  f"patch of {stages['vision_found']:.0%} of the things shown and places the gripper within "
+                  f"{stages['vision_gripper_px']} px, objects within {stages['vision_object_px']} px (mean error per "
+                  "axis)", file=sys.stderr)
         vision_tower = {k: v.detach().clone() for k, v in model.towers.state_dict().items()}
     if cfg.freeze_vision:  # from here on (stage 1 and the VLA steps) the tower stays as stage 0 left it
         model.towers.requires_grad_(False)
     if cfg.ground_steps:
         stages.update(pretrain_grounding(model, targets, cfg, show=show))
         if show:
-            print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder answers "
-                  f"'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)", file=sys.stderr)
+            print(f"stage 1: {cfg.ground_steps} grounding steps in {stages['ground_seconds']:.0f} s; the decoder "
+                  f"answers 'where should the gripper go?' within {stages['ground_px']} px (mean error per axis)",
+                  file=sys.stderr)
     return stages, vision_tower

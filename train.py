@@ -29,9 +29,9 @@ computes the LM head only where a label is (`MetaVLA.forward(all_logits=False)`)
 loop steps a suite's episodes together.
 
 Left out: gradient accumulation, FlashAttention, the RLDS shuffle buffer (we sample uniformly over frames).
-Checkpoints are the directory of docs/design.md ("Checkpoints"), swapped into place so that a crash at any point leaves one
-(loading.atomic_directory); `--resume` restores optimiser, step, RNG and bank state, so a resumed CPU run ends
-with exactly the weights of an uninterrupted one. A run never writes over another: a non-empty --out needs
+Checkpoints are the directory of docs/design.md ("Checkpoints"), swapped into place so that a crash at any point
+leaves one (loading.atomic_directory); `--resume` restores optimiser, step, RNG and bank state, so a resumed CPU
+run ends with exactly the weights of an uninterrupted one. A run never writes over another: a non-empty --out needs
 --resume or --overwrite, and a directory that a live run holds (RunLock) is refused. Bad input (flags, data,
 checkpoints) is refused in one line before anything trains, and a non-finite loss or weight ends the run without
 saving.
@@ -98,7 +98,8 @@ def input_checks():
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = evaluate.OneLineParser(prog="train.py", description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = evaluate.OneLineParser(prog="train.py", description=__doc__.split("\n")[0],
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tiny", action="store_true", help="the laptop run: toy world, tiny model, CPU-sized defaults")
     p.add_argument("--resume", default="", help="continue the run in this output directory")
     p.add_argument("--overwrite", action="store_true",
@@ -107,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "input checks and stages 0 and 1); a run refused before that leaves them")
     p.add_argument("--device", default="", help="cpu | cuda | cuda:N (default: cuda when available)")
     p.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice); 1 helps on a busy machine")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (default: torch's choice); 1 helps on a busy machine")
     helps = flag_help()
     for f in fields(TrainConfig):
         _add_flag(p, f.name, f.type, helps[f.name], f.default, TINY_DEFAULTS.get(f.name))
@@ -134,7 +136,8 @@ def flag_help() -> dict:
         "lr": "AdamW learning rate, constant unless --cooldown (paper and OpenVLA: 5e-4)",
         "cooldown": "the share of each loop's last steps over which the lr falls linearly to 0 (0 = constant)",
         "weight_decay": "AdamW weight decay",
-        "lora_rank": "LoRA rank on the backbone's linear layers, which then stay frozen (0 = train every weight; paper: 32)",
+        "lora_rank": "LoRA rank on the backbone's linear layers, which then stay frozen (0 = train every weight; "
+                     "paper: 32)",
         "lora_alpha": "LoRA alpha (0 = OpenVLA's min(rank, 16))",
         "lora_dropout": "dropout on LoRA's input",
         "K": "refresh the context memory every K steps (paper: 200)",
@@ -167,7 +170,8 @@ def flag_help() -> dict:
         "mar_hidden": "MAR's width (paper: 2048)",
         "mar_latent": "the stochastic path's latent size dz (paper: 2048)",
         "mar_heads": "MAR's attention heads",
-        "mar_attentive": "MAR's attention (default); --no-mar-attentive: a Neural Process's mean over the context instead",
+        "mar_attentive": "MAR's attention (default); --no-mar-attentive: a Neural Process's mean over the context "
+                         "instead",
         "mar_reading": f"where MAR reads: {' or '.join(mv.MAR_READINGS)} (once: one query before the action, its W_m m "
                        "added at every position; per-position: a query at each decoded token, keys from the same "
                        "position of the context frames)",
@@ -200,8 +204,8 @@ def _add_flag(p, name, type_name, text, default, tiny_default=None):
 # The tiny run's tower is pre-trained (stage 0) and then frozen. No image augmentation: the frozen tower reports
 # absolute positions, and the random crop moves the frame by up to 3 px, most of the expert's 5 px proportional
 # zone (toy_world.EXPERT_GAIN); the colour jitter goes with it (one flag, as in OpenVLA). The decoder names its plan
-# before each action (plan_tokens; toy_curriculum.py, "Plans"); stage 1 is off, as it asks the same. The lr cools down to 0
-# over the last quarter of each stage: OpenVLA keeps its lr constant, but the tiny run stops far from converged
+# before each action (plan_tokens; toy_curriculum.py, "Plans"); stage 1 is off, as it asks the same. The lr cools down
+# to 0 over the last quarter of each stage: OpenVLA keeps its lr constant, but the tiny run stops far from converged
 # (about one pass over its target frames), and the cooldown lowers the loss it stops at. The step counts fit the
 # run in ten minutes on two CPU cores, with a margin; the figures that chose them are in docs/tiny_run.md.
 TINY_DEFAULTS = dict(out="runs/tiny", max_steps=3000, batch_size=32, lr=1e-3, cooldown=0.25, K=200, b_C=16,
@@ -249,7 +253,8 @@ def build_model(cfg: TrainConfig, tiny: bool, overrides: dict, device, tokenizer
     if not cfg.uses_mar and model.mar is not None:
         raise TrainError(f"--recipe sft: the --init checkpoint {cfg.init} already has MAR")
     if cfg.uses_mar and model.config.mar_stochastic != (cfg.recipe == "metavla-stochastic"):
-        raise TrainError(f"--recipe {cfg.recipe}: the --init checkpoint's MAR has stochastic={model.config.mar_stochastic}")
+        raise TrainError(f"--recipe {cfg.recipe}: the --init checkpoint's MAR has "
+                         f"stochastic={model.config.mar_stochastic}")
     if cfg.lora_rank:
         # LoRA on the backbone's linear layers; the backbone itself is frozen. MAR and the new LM-head
         # columns W_m are new weights and are trained in full.
@@ -352,7 +357,8 @@ def load_weights(model: mv.MetaVLA, ckpt: Path):
     """Resume: the rebuilt model (same recipe, same LoRA adapters) takes the saved tensors, strictly."""
     missing, unexpected = model.load_state_dict(loading.checkpoint_tensors(ckpt), strict=False)
     if missing or unexpected:
-        raise TrainError(f"--resume {ckpt}: weights do not match the run's model (missing {missing[:3]}, unexpected {unexpected[:3]})")
+        raise TrainError(f"--resume {ckpt}: weights do not match the run's model (missing {missing[:3]}, unexpected "
+                         f"{unexpected[:3]})")
 
 
 def check_weights(model: nn.Module, step: int) -> None:
@@ -487,9 +493,9 @@ def remove_run(out: Path) -> None:
 
 
 def truncate_metrics(path: Path, step: int) -> None:
-    """Resume: metrics.jsonl (and curve.jsonl) keep the rows of the steps the checkpoint holds. A run that crashed logged steps
-    after its last save, which the resumed run trains and logs again; a crash while writing can also leave its
-    last row cut short. Rewritten beside and renamed, so a crash here leaves the old file."""
+    """Resume: metrics.jsonl (and curve.jsonl) keep the rows of the steps the checkpoint holds. A run that crashed
+    logged steps after its last save, which the resumed run trains and logs again; a crash while writing can also
+    leave its last row cut short. Rewritten beside and renamed, so a crash here leaves the old file."""
     if not path.exists():
         return
     lines = [line for line in path.read_text().splitlines() if line.strip()]
@@ -607,9 +613,11 @@ class Run:
         self.window.append(row)
         if self.is_main and ((step + 1) % self.cfg.log_every == 0 or step + 1 == self.cfg.max_steps):
             mean = {k: float(np.mean([r[k] for r in self.window])) for k in self.window[0]}
-            self.metrics_file.write(json.dumps({"step": step + 1, **mean, "seconds": round(time.time() - self.t0, 2)}) + "\n")
+            line = {"step": step + 1, **mean, "seconds": round(time.time() - self.t0, 2)}
+            self.metrics_file.write(json.dumps(line) + "\n")
             self.metrics_file.flush()
-            bar.set_postfix(loss=f"{mean['loss']:.3f}", acc=f"{mean['action_accuracy']:.3f}", l1=f"{mean['l1_loss']:.3f}")
+            bar.set_postfix(loss=f"{mean['loss']:.3f}", acc=f"{mean['action_accuracy']:.3f}",
+                            l1=f"{mean['l1_loss']:.3f}")
             self.window = []
 
     def curve_point(self, step: int) -> None:
@@ -647,7 +655,8 @@ def train(argv=None) -> dict:
 
     def step(i):
         if r.context_bank is not None and r.context_bank.due(i):
-            r.last_draw = refresh_context(model, r.context_bank, r.plans)  # every K steps: new pairs (x_C, y_C), new memory
+            # every K steps: new pairs (x_C, y_C), a new memory
+            r.last_draw = refresh_context(model, r.context_bank, r.plans)
         batch = r.target_bank.next_batch()
         px = model.preprocess(batch.images, train=cfg.image_aug, generator=r.generator)
         ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask,
@@ -721,7 +730,8 @@ def _start_run(argv, lock: RunLock) -> Run:
         if cfg.freeze_vision:
             model.towers.requires_grad_(False)
     else:
-        stages, vision_tower = toy_curriculum.before_training(model, cfg, curriculum_suites(cfg, suites), show=rank == 0)
+        stages, vision_tower = toy_curriculum.before_training(model, cfg, curriculum_suites(cfg, suites),
+                                                              show=rank == 0)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = loop.adamw(trainable, cfg)
     generator = torch.Generator().manual_seed(cfg.seed + rank)  # image augmentation
@@ -874,11 +884,13 @@ def finish_run(r: Run) -> dict:
     summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux, **r.stages}
     if r.is_main:
         r.metrics_file.close()
-        ckpt = save_checkpoint(model, cfg, {**r.meta, "last_draw": r.last_draw, "training_context": training_context},
-                               cfg.max_steps, r.optimizer, r.target_bank, context_bank, r.generator, merge=cfg.merge_lora)
+        run = {**r.meta, "last_draw": r.last_draw, "training_context": training_context}
+        ckpt = save_checkpoint(model, cfg, run, cfg.max_steps, r.optimizer, r.target_bank, context_bank, r.generator,
+                               merge=cfg.merge_lora)
         plot_curves(out / "metrics.jsonl", out / "curves.png")
         last = loading.read_jsonl(out / "metrics.jsonl")[-1]
-        summary.update(checkpoint=str(ckpt), **{k: round(last[k], 4) for k in ("imitation_loss", "action_accuracy", "l1_loss")})
+        summary.update(checkpoint=str(ckpt),
+                       **{k: round(last[k], 4) for k in ("imitation_loss", "action_accuracy", "l1_loss")})
         print(f"trained {cfg.max_steps - r.start} steps in {seconds:.0f} s: accuracy {last['action_accuracy']:.3f}, "
               f"imitation loss {last['imitation_loss']:.3f}, L1 {last['l1_loss']:.4f}\n"
               f"checkpoint {ckpt}\ncurves {out / 'curves.png'}", file=sys.stderr)

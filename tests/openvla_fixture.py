@@ -15,8 +15,8 @@ Nothing can be downloaded here, so the path from a released OpenVLA checkpoint i
     `tokenizer.model` and the tokenizer side files.
 
 `reference_forward` / `reference_generate` rebuild the OpenVLA composition from those files with timm and
-transformers only (openvla-7b's modeling_prismatic.py): both towers stop at block L-2 with no final norm, DINO's 5 prefix
-tokens are dropped, features are concatenated per patch (DINO first), projected, and fed to Llama as
+transformers only (openvla-7b's modeling_prismatic.py): both towers stop at block L-2 with no final norm, DINO's 5
+prefix tokens are dropped, features are concatenated per patch (DINO first), projected, and fed to Llama as
 `[embed(BOS), patches, embed(rest of the prompt)]`. The tests compare `metavla.MetaVLA` against them.
 
 What it leaves out: the remote-code files of the hub repo (`modeling_prismatic.py`, ...; `auto_map` points
@@ -283,12 +283,13 @@ def text_config_dict(*, hidden: int, layers: int, heads: int, kv_heads: int, int
     """
     if not full:
         if (heads, kv_heads) != (32, 32):
-            raise ValueError(f"a minimal text_config implies LlamaConfig's 32 heads (kv heads = heads), got {heads} / {kv_heads}")
+            raise ValueError(f"a minimal text_config implies LlamaConfig's 32 heads (kv heads = heads), got {heads} / "
+                             f"{kv_heads}")
         return dict(OPENVLA_TEXT_CONFIG)
-    return {**OPENVLA_TEXT_CONFIG, "hidden_size": hidden, "intermediate_size": intermediate, "num_hidden_layers": layers,
-            "num_attention_heads": heads, "num_key_value_heads": kv_heads, "rms_norm_eps": 1e-6, "rope_theta": 10000.0,
-            "max_position_embeddings": 2048, "hidden_act": "silu", "bos_token_id": 1, "eos_token_id": 2,
-            "tie_word_embeddings": False, "attention_bias": False}
+    return {**OPENVLA_TEXT_CONFIG, "hidden_size": hidden, "intermediate_size": intermediate,
+            "num_hidden_layers": layers, "num_attention_heads": heads, "num_key_value_heads": kv_heads,
+            "rms_norm_eps": 1e-6, "rope_theta": 10000.0, "max_position_embeddings": 2048, "hidden_act": "silu",
+            "bos_token_id": 1, "eos_token_id": 2, "tie_word_embeddings": False, "attention_bias": False}
 
 
 def llama_sizes(text_config: dict, hidden: int, layers: int, intermediate: int) -> dict:
@@ -334,7 +335,8 @@ def train_sentencepiece(vocab_size: int = 1000, seed: int = 0) -> bytes:
         verb = rng.choice(w["verbs"])
         a, b = rng.choice(w["objects"]), rng.choice(w["places"])
         instruction = verb.format(a, b)
-        lines += [PROMPT.format(instruction).split("\n")[0], "Out: " + " ".join(rng.choice("0123456789") for _ in range(3)),
+        lines += [PROMPT.format(instruction).split("\n")[0],
+                  "Out: " + " ".join(rng.choice("0123456789") for _ in range(3)),
                   instruction.capitalize() + ". The gripper closes, then the arm moves up."]
     return metavla.train_sentencepiece(lines, vocab_size)
 

@@ -276,7 +276,8 @@ def test_attention_weights_are_the_softmax_that_weighs_the_values():
     query = mar.deterministic.key_query_mlp(queries(4)[None])  # (1, 4, C)
     w = block.weights(query, memory.k, memory.set_mask)  # (1, nh, 4, Nc)
     q = block._heads(block.q_proj(query))
-    want = torch.nn.functional.scaled_dot_product_attention(q, memory.k, memory.v, attn_mask=memory.set_mask[:, None, None])
+    want = torch.nn.functional.scaled_dot_product_attention(q, memory.k, memory.v,
+                                                            attn_mask=memory.set_mask[:, None, None])
     torch.testing.assert_close(w @ memory.v, want, rtol=1e-5, atol=1e-6)
     a = mar.attention(queries(4), memory)  # (B, Nc)
     assert a.shape == (4, 7) and torch.all(a[:, 5:] == 0)

@@ -84,7 +84,8 @@ def test_row_judges_targets_both_ways():
     # measured ratios meet a target only with their whole interquartile range on its side
     rounds = [0.98, 1.01, 1.02, 1.03, 1.06]  # median 1.02, quartiles 1.01-1.03
     assert bench.row("x", 1.0, 1.0, "ms", rounds, "b / o", "cpu", (">=", 1.0))["met"] is True
-    assert bench.row("x", 1.0, 1.0, "ms", rounds, "b / o", "cpu", (">=", 1.02))["met"] is False  # median on it, q1 below
+    # the median on it, q1 below
+    assert bench.row("x", 1.0, 1.0, "ms", rounds, "b / o", "cpu", (">=", 1.02))["met"] is False
     assert bench.row("x", 1.0, 1.0, "ms", rounds, "w / wo", "cpu", ("<=", 1.03))["met"] is True
     assert bench.row("x", 1.0, 1.0, "ms", rounds, "w / wo", "cpu", ("<=", 1.025))["met"] is False
 
@@ -117,8 +118,8 @@ def test_gpu_latency_rows_dry_run_on_cpu():
         rows = bench.latency_rows(model, torch.device("cpu"), bench.QUICK, "dry", "cpu")
     finally:
         torch.set_num_threads(threads)
-    assert [r["name"] for r in rows] == ["dry/prefill", "dry/predict_action B=1", f"dry/actions per s B={bench.GPU_BATCH}",
-                                         "dry/decode step vs bandwidth"]
+    assert [r["name"] for r in rows] == ["dry/prefill", "dry/predict_action B=1",
+                                         f"dry/actions per s B={bench.GPU_BATCH}", "dry/decode step vs bandwidth"]
     for r in rows:
         assert math.isfinite(r["ours"]) and r["ours"] > 0, r
         assert r["ratio"] is None or (math.isfinite(r["ratio"]) and r["ratio"] > 0), r

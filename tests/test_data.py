@@ -479,7 +479,8 @@ def test_crop_and_resize_equals_tf_kernel(h, w):
     """Float values against the float32 transcription of TF's kernel, for the centred and for random boxes."""
     images = sample_images(h, w, seed=1)
     x = data.to_float(torch.from_numpy(images).permute(0, 3, 1, 2))
-    boxes = torch.cat([data.crop_boxes(1, train=False), data.crop_boxes(1, train=True, generator=torch.Generator().manual_seed(2))])
+    boxes = torch.cat([data.crop_boxes(1, train=False),
+                       data.crop_boxes(1, train=True, generator=torch.Generator().manual_seed(2))])
     ours = data.crop_and_resize(x, boxes, (h, w)).permute(0, 2, 3, 1).numpy()  # (2, h, w, 3)
     for i in range(2):
         expected = tf_crop_and_resize(images[i].astype(np.float32) * np.float32(1 / 255), boxes[i].numpy(), (h, w))
@@ -644,8 +645,8 @@ def test_split_is_deterministic_disjoint_and_per_task(toy_dir):
     suite = data.LiberoSuite(toy_dir / "toy_spatial")
     target, context = data.split_demos(suite, 1 / 3, seed=0)
     assert target.demos().isdisjoint(context.demos()) and len(target.demos() | context.demos()) == 30
-    assert sorted(suite.episodes[e].task for e in context.episode_ids) == sorted(t.name for t in
-                                                                                 toy_world.toy_benchmark("toy_spatial").tasks)
+    tasks = toy_world.toy_benchmark("toy_spatial").tasks
+    assert sorted(suite.episodes[e].task for e in context.episode_ids) == sorted(t.name for t in tasks)
     assert len(target) + len(context) == len(suite)
     again = data.split_demos(suite, 1 / 3, seed=0)[1]
     assert again.demos() == context.demos() and data.split_demos(suite, 1 / 3, seed=1)[1].demos() != context.demos()

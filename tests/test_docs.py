@@ -1,6 +1,7 @@
 """The README and docs/ point at the code as `file.py:name`; every such reference names a definition. The code
 and the docs cite sections as `(docs/design.md, "The KL weight")`, `(toy_curriculum.py, "Plans")` or, inside one
-file, `(section "Plans")`; every such citation names a heading that is there."""
+file, `(section "Plans")`; every such citation names a heading that is there. And the code reads in one layout:
+no line of a .py file is longer than 120 characters, and no module imports, however late, one that imports it."""
 import argparse
 import ast
 import bisect
@@ -183,8 +184,92 @@ def test_train_help_shows_the_tiny_defaults_and_the_choices():
     import train
 
     helps = {a.dest: a.help for a in train.build_parser()._actions}
-    assert "default 75000; with --tiny 3000" in helps["max_steps"] and "default 0.0005; with --tiny 0.001" in helps["lr"]
+    assert "default 75000; with --tiny 3000" in helps["max_steps"]
+    assert "default 0.0005; with --tiny 0.001" in helps["lr"]
     for recipe in train.RECIPES:
         assert recipe in helps["recipe"]
     assert "5single+1bimanual" in helps["aux"] and "frames or tasks" in helps["target_sampling"]
     assert "5 (gripper x, y, kind, target x, y)" in helps["plan_tokens"]
+
+
+# ---------------------------------------------------------------------------------------------------
+# The code's layout
+
+MAX_LINE = 120  # characters per line of every .py file, tests included
+
+
+def python_files(root: Path) -> list:
+    return [*sorted(root.glob("*.py")), *sorted((root / "tests").glob("*.py"))]
+
+
+def long_lines(root: Path, files: list) -> list:
+    """'file:line: N characters' for every line of `files` longer than MAX_LINE."""
+    return [f"{file.relative_to(root)}:{n}: {len(line)} characters"
+            for file in files for n, line in enumerate(file.read_text().splitlines(), 1) if len(line) > MAX_LINE]
+
+
+def test_no_python_line_is_longer_than_120_characters():
+    files = python_files(ROOT)
+    assert len(files) > 20
+    assert not long_lines(ROOT, files), "\n".join(long_lines(ROOT, files))
+
+
+def test_the_line_check_names_each_long_line(tmp_path):
+    (tmp_path / "m.py").write_text("x = 1\n" + "y = '" + "a" * 115 + "'\n" + "z = '" + "a" * 114 + "'\n")
+    assert long_lines(tmp_path, [tmp_path / "m.py"]) == ["m.py:2: 121 characters"]
+
+
+def project_imports(root: Path) -> dict:
+    """{module: the modules of root/*.py it imports anywhere in its code, a function's late import too}."""
+    modules = {p.stem: p for p in root.glob("*.py")}
+    graph = {}
+    for name, path in modules.items():
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                found.add(node.module.split(".")[0])
+        graph[name] = sorted(found & set(modules) - {name})
+    return graph
+
+
+def import_cycle(graph: dict) -> list | None:
+    """A cycle of imports, [a, b, ..., a], or None (depth first, modules and their imports in sorted order)."""
+    done, path = set(), []
+
+    def visit(name):
+        path.append(name)
+        for child in graph[name]:
+            if child in path:
+                return path[path.index(child):] + [child]
+            if child not in done and (cycle := visit(child)):
+                return cycle
+        done.add(path.pop())
+        return None
+
+    for name in sorted(graph):
+        if name not in done and (cycle := visit(name)):
+            return cycle
+    return None
+
+
+def test_no_module_imports_one_that_imports_it():
+    """train.py runs evaluate.py's rollouts and evaluate.py redraws a run's memory: both build on run_data.py, which
+    imports neither, so that each reads without the other."""
+    graph = project_imports(ROOT)
+    assert {"run_data", "evaluate"} <= set(graph["train"]) and "run_data" in graph["evaluate"]
+    assert "train" not in graph["evaluate"] + graph["toy_controls"] + graph["run_data"]
+    assert import_cycle(graph) is None, " -> ".join(import_cycle(graph))
+
+
+def test_the_cycle_check_finds_a_late_import_cycle(tmp_path):
+    (tmp_path / "a.py").write_text("import b\nimport numpy\n")
+    (tmp_path / "b.py").write_text("def f():\n    import c\n")
+    (tmp_path / "c.py").write_text("from a import x\n")
+    (tmp_path / "d.py").write_text("import a\nimport d\n")
+    graph = project_imports(tmp_path)
+    assert graph == {"a": ["b"], "b": ["c"], "c": ["a"], "d": ["a"]}
+    assert import_cycle(graph) == ["a", "b", "c", "a"]
+    (tmp_path / "c.py").write_text("x = 1\n")
+    assert import_cycle(project_imports(tmp_path)) is None

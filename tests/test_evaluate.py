@@ -294,7 +294,8 @@ def test_spawned_workers(tmp_path, capsys):
     (["--policy", "expert", "--suite", "toy_spatial", "--tasks", "0,99"], "--tasks: toy_spatial has tasks 0..9"),
     (["--policy", "expert", "--suite", "toy_spatial", "--trials", "51"], "--trials"),
     (["--policy", "expert", "--suite", "libero_spatial"], "only in the toy world"),
-    (["--policy", "expert", "--suite", "toy_spatial", "--device", "gpu0"], "--device gpu0: expected cpu, cuda or cuda:N"),
+    (["--policy", "expert", "--suite", "toy_spatial", "--device", "gpu0"],
+     "--device gpu0: expected cpu, cuda or cuda:N"),
     (["--checkpoint", "runs/tny", "--suite", "toy_spatial"], "runs/tny: no such directory"),
     (["--checkpoint", "a/b", "--suite", "toy_spatial"], "a/b: no such directory"),  # not a download
 ])
@@ -307,7 +308,8 @@ def test_bad_input_is_one_line(argv, message, tmp_path, capsys):
 def test_tiny_vla_on_toy_world_with_video(tiny_checkpoint, tmp_path, capsys):
     rc, out, err, summary = run_cli(["--checkpoint", tiny_checkpoint, "--suite", "toy_spatial", "--tasks", 3,
                                      "--trials", 2, "--max-steps", 4, "--unnorm-key", "libero_spatial",
-                                     "--video-dir", tmp_path / "v", "--results", tmp_path / "r.jsonl", "--json"], capsys)
+                                     "--video-dir", tmp_path / "v", "--results", tmp_path / "r.jsonl", "--json"],
+                                    capsys)
     assert rc == 0, err
     assert summary["episodes"] == 2 and summary["errors"] == 0
     first, second = sorted(read_lines(tmp_path / "r.jsonl"), key=lambda r: r["trial"])
@@ -330,8 +332,8 @@ def test_resume_refuses_the_results_of_other_weights_at_the_same_path(tmp_path, 
 
     ckpt, results = tmp_path / "ckpt", tmp_path / "r.jsonl"
     model = MetaVLA(MetaVLAConfig.tiny(center_crop=True))
-    model.dataset_statistics = {"toy_spatial": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]},
-                                                "num_transitions": 1, "num_trajectories": 1}}
+    action = {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}
+    model.dataset_statistics = {"toy_spatial": {"action": action, "num_transitions": 1, "num_trajectories": 1}}
     model.save_pretrained(ckpt)
     argv = ["--checkpoint", ckpt, "--suite", "toy_spatial", "--tasks", 0, "--trials", 1, "--max-steps", 2,
             "--results", results]
@@ -360,8 +362,8 @@ def test_non_finite_weights_are_refused_in_one_line(tmp_path, capsys):
     from metavla import MetaVLA, MetaVLAConfig
 
     model = MetaVLA(MetaVLAConfig.tiny())
-    model.dataset_statistics = {"toy_spatial": {"action": {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]},
-                                                "num_transitions": 1, "num_trajectories": 1}}
+    action = {"q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}
+    model.dataset_statistics = {"toy_spatial": {"action": action, "num_transitions": 1, "num_trajectories": 1}}
     with torch.no_grad():
         model.llm.layers[0].mlp.up_proj.weight[0, 0] = float("nan")
     model.save_pretrained(tmp_path / "ckpt")
@@ -524,7 +526,8 @@ def test_libero_trial_k_is_openvlas_trial_k_however_scheduled(monkeypatch):
     suite, task, trials = "libero_goal", 0, range(4)
     _, get_libero_path, OffScreenRenderEnv = evaluate.import_libero()
     bench = evaluate.open_benchmark(suite)
-    bddl = os.path.join(get_libero_path("bddl_files"), bench.get_task(task).problem_folder, bench.get_task(task).bddl_file)
+    bddl = os.path.join(get_libero_path("bddl_files"), bench.get_task(task).problem_folder,
+                        bench.get_task(task).bddl_file)
     init_states = bench.get_task_init_states(task)
     env = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=64, camera_widths=64)
     env.seed(0)  # run_libero_eval.py: one environment per task, seeded once, trials in order

@@ -69,7 +69,8 @@ def test_the_eval_trials_limit_is_the_toy_tasks_initial_states(capsys, tmp_path)
     suites, and each toy task has that many initial states, the most trials evaluate.py takes."""
     assert len(toy_world.toy_benchmark("toy_goal").get_task_init_states(0)) == toy_world.N_INIT_STATES
     argv = ["--tiny", "--data", MISSING_DATA, "--out", str(tmp_path / "run")]
-    assert f"--data {MISSING_DATA}: no such directory" in refused(capsys, argv + ["--eval-trials", str(toy_world.N_INIT_STATES)])
+    line = refused(capsys, argv + ["--eval-trials", str(toy_world.N_INIT_STATES)])
+    assert f"--data {MISSING_DATA}: no such directory" in line
     assert "--eval-trials" in refused(capsys, argv + ["--eval-trials", str(toy_world.N_INIT_STATES + 1)])
 
 
@@ -94,7 +95,8 @@ def test_a_finished_run_is_never_replaced_without_overwrite(capsys, tmp_path):
     out = make_run(tmp_path / "run")
     line = refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(out)])
     assert f"--out {out}: not empty" in line and f"--resume {out}" in line and "--overwrite" in line
-    assert "--max-steps must be at least 1" in refused(capsys, ["--tiny", "--out", str(out), "--overwrite", "--max-steps", "0"])
+    line = refused(capsys, ["--tiny", "--out", str(out), "--overwrite", "--max-steps", "0"])
+    assert "--max-steps must be at least 1" in line
     line = refused(capsys, ["--tiny", "--data", MISSING_DATA, "--out", str(out), "--overwrite"])
     assert f"--data {MISSING_DATA}" in line
     assert (out / "checkpoint" / "train_state.pt").read_bytes() == b"a good checkpoint"
@@ -204,7 +206,8 @@ def test_a_mistyped_init_is_a_missing_directory_not_a_download(capsys, tmp_path,
         loading.resolve_path("a/b")
     (tmp_path / "snapshot").mkdir()
     asked = []
-    monkeypatch.setattr(huggingface_hub, "snapshot_download", lambda repo: asked.append(repo) or str(tmp_path / "snapshot"))
+    monkeypatch.setattr(huggingface_hub, "snapshot_download",
+                        lambda repo: asked.append(repo) or str(tmp_path / "snapshot"))
     assert loading.resolve_path("hf:openvla/openvla-7b") == tmp_path / "snapshot" and asked == ["openvla/openvla-7b"]
     with pytest.raises(loading.CheckpointError, match="expected hf:org/name"):
         loading.resolve_path("hf:openvla")

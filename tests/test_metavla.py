@@ -85,8 +85,10 @@ def test_llama_loader_names_bad_keys(hf_llama_dir, tmp_path):
         state.update(load_file(f))
     (tmp_path / "config.json").write_text((path / "config.json").read_text())
     cases = {
-        "unexpected key 'model.layers.1.mlp.up_proj.wieght'": lambda s: s.update({"model.layers.1.mlp.up_proj.wieght": s.pop("model.layers.1.mlp.up_proj.weight")}),
-        "missing key 'model.layers.2.self_attn.k_proj.weight'": lambda s: s.pop("model.layers.2.self_attn.k_proj.weight"),
+        "unexpected key 'model.layers.1.mlp.up_proj.wieght'":
+            lambda s: s.update({"model.layers.1.mlp.up_proj.wieght": s.pop("model.layers.1.mlp.up_proj.weight")}),
+        "missing key 'model.layers.2.self_attn.k_proj.weight'":
+            lambda s: s.pop("model.layers.2.self_attn.k_proj.weight"),
         "key 'model.norm.weight' has shape (65,)": lambda s: s.update({"model.norm.weight": torch.ones(65)}),
     }
     for name, corrupt in cases.items():
@@ -128,7 +130,8 @@ def test_vit_features_match_timm(kind, tmp_path):
     ref, config = _timm_pair(kind)
     loading.save_tensors(ref.state_dict(), tmp_path / "model.safetensors")
     table = openvla_hf.vit_key_table("", "", config, layer_scale="gamma")
-    ours = loading.load_into(lambda: mv.ViT(config), [tmp_path / "model.safetensors"], table, torch.float32, "cpu").eval()
+    ours = loading.load_into(lambda: mv.ViT(config), [tmp_path / "model.safetensors"], table, torch.float32,
+                             "cpu").eval()
     assert len(ours.blocks) == 3  # block 3 (the last) is skipped by name: features come from block 2
     x = torch.randn(2, 3, 28, 28)
     with torch.no_grad():
@@ -165,7 +168,8 @@ def test_action_tokenizer_matches_openvla():
 def test_action_tokenizer_known_values():
     tok = mv.ActionTokenizer(32000)
     assert tok.encode(np.array([-1.0, 1.0])).tolist() == [31999, 31744]
-    np.testing.assert_allclose(tok.decode(np.array([31744, 31745, 31999, 31872])), [0.99608, 0.99608, -0.99608, 0.0], atol=1e-5)
+    np.testing.assert_allclose(tok.decode(np.array([31744, 31745, 31999, 31872])), [0.99608, 0.99608, -0.99608, 0.0],
+                               atol=1e-5)
     assert len(np.unique(tok.decode(np.arange(31744, 32000)))) == 255
     a = np.random.default_rng(1).uniform(-1, 1, 10_000)
     assert np.abs(tok.decode(tok.encode(a)) - a).max() <= 2 / 255 + 1e-9  # within one bin width
@@ -589,7 +593,8 @@ def test_non_finite_weights_are_refused_by_file_and_key(tiny, tmp_path):
     with torch.no_grad():
         tiny.llm.norm.weight[3] = float("nan")
     tiny.save_pretrained(tmp_path / "nan")
-    with pytest.raises(loading.CheckpointError, match=r"nan/model\.safetensors: key 'llm\.norm\.weight' holds NaN or infinite"):
+    with pytest.raises(loading.CheckpointError,
+                       match=r"nan/model\.safetensors: key 'llm\.norm\.weight' holds NaN or infinite"):
         mv.MetaVLA.from_pretrained(tmp_path / "nan")
     torch.manual_seed(0)
     model = mv.MetaVLA(mv.MetaVLAConfig.tiny(mar=True))
@@ -647,7 +652,8 @@ def save_killed_at(path, point, monkeypatch, save=None):
         rename(src, dst)
 
     def killing_rmtree(target, ignore_errors=False):
-        if point == "remove .checkpoint.old" and os.path.basename(target) == ".checkpoint.old" and os.path.exists(target):
+        old = os.path.basename(target) == ".checkpoint.old" and os.path.exists(target)
+        if point == "remove .checkpoint.old" and old:
             raise Killed
     with monkeypatch.context() as m:
         m.setattr(os, "rename", killing_rename)

@@ -40,7 +40,8 @@ def scene_images(n: int = 2) -> np.ndarray:  # (n, H, W, 3) uint8, upright
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:IMAGE_HW[0], 0:IMAGE_HW[1]]
     base = np.stack([xx * 4, yy * 5, (xx + yy) * 2], -1)
-    return np.stack([np.clip(base + rng.integers(-60, 61, base.shape) + 40 * k, 0, 255) for k in range(n)]).astype(np.uint8)
+    frames = [np.clip(base + rng.integers(-60, 61, base.shape) + 40 * k, 0, 255) for k in range(n)]
+    return np.stack(frames).astype(np.uint8)
 
 
 def expected_tensor_count(dino_depth: int, siglip_depth: int, llm_layers: int) -> int:
@@ -177,7 +178,8 @@ def test_config_json_preprocessor_and_statistics_fields(ckpt, ckpt_dir):
     ds = json.loads((ckpt_dir / "dataset_statistics.json").read_text())
     action = ds["libero_object_no_noops"]["action"]
     assert set(action) == {"mean", "std", "min", "max", "q01", "q99", "mask"}
-    assert action["mask"] == [True] * 6 + [False] and {"num_transitions", "num_trajectories"} <= set(ds["libero_object_no_noops"])
+    assert action["mask"] == [True] * 6 + [False]
+    assert {"num_transitions", "num_trajectories"} <= set(ds["libero_object_no_noops"])
     assert json.loads((ckpt_dir / "added_tokens.json").read_text()) == {"<PAD>": 32000}
 
 
@@ -211,7 +213,8 @@ def test_a_text_config_as_openvlas_save_pretrained_writes_it_loads_with_its_own_
                                       llm_kv_heads=4, full_text_config=True, llm_backbone_id="llama2-7b-pure")
     config = json.loads((tmp_path / "saved" / "config.json").read_text())
     assert config["llm_backbone_id"] == "llama2-7b-pure" and config["text_config"]["num_attention_heads"] == 4
-    with pytest.warns(UserWarning, match=r"text_config 'num_attention_heads' is 4, llm_backbone_id 'llama2-7b-pure' has 32"):
+    with pytest.warns(UserWarning,
+                      match=r"text_config 'num_attention_heads' is 4, llm_backbone_id 'llama2-7b-pure' has 32"):
         model = load_ours(tmp_path / "saved")
     assert (model.config.llm.heads, model.config.llm.layers, model.config.llm.hidden) == (4, 3, 64)
     g = torch.Generator().manual_seed(6)
@@ -231,7 +234,8 @@ def test_the_released_minimal_text_config_loads_without_a_warning(ckpt_dir):
 
 
 @pytest.mark.parametrize("edit, pattern", [
-    ({"text_config": {"hidden_size": 4096}}, r"config\.json: text_config 'hidden_size' is 4096, but the weights have 128"),
+    ({"text_config": {"hidden_size": 4096}},
+     r"config\.json: text_config 'hidden_size' is 4096, but the weights have 128"),
     ({"text_config": {"num_hidden_layers": 32}}, r"'num_hidden_layers' is 32, but the weights have 2"),
     ({"llm_backbone_id": "llama2-13b-pure"}, r"config\.json: text_config: .*heads 40"),  # 13B's 40 heads: 128 / 40
 ])
@@ -265,7 +269,8 @@ def test_sentencepiece_model_has_llama2_ids(ckpt, ckpt_dir):
 
 def test_small_towers_have_the_real_architectures():
     """Built on the meta device, the real towers differ from ours in sizes only."""
-    real_sizes = {of.TIMM_MODEL_IDS[0]: (1024, 24, 4096), of.TIMM_MODEL_IDS[1]: (1152, 27, 4304)}  # openvla-7b's timm towers
+    # openvla-7b's timm towers
+    real_sizes = {of.TIMM_MODEL_IDS[0]: (1024, 24, 4096), of.TIMM_MODEL_IDS[1]: (1152, 27, 4304)}
     for timm_id, width, depth in ((of.TIMM_MODEL_IDS[0], 64, 4), (of.TIMM_MODEL_IDS[1], 96, 5)):
         real_width, real_depth, real_mlp = real_sizes[timm_id]
         real = of.make_tower(timm_id, image_size=224, width=real_width, depth=real_depth, device="meta")
@@ -320,7 +325,8 @@ def test_reference_actions_exercise_the_bin_arithmetic(reference_actions):
     q01, q99 = np.array(stats(of.FINETUNE_KEY)["q01"]), np.array(stats(of.FINETUNE_KEY)["q99"])
     assert ((a[:6] >= q01[:6]) & (a[:6] <= q99[:6])).all() and -1 < a[6] < 1  # gripper stays normalised
     # OpenVLA action_tokenizer.py: 31872 -> 0.0, 31999 -> -0.99608, 31744 and 31745 -> +0.99608
-    centre = of.reference_unnormalize([31872, 31999, 31744, 31745], {"q01": [0] * 4, "q99": [1] * 4, "mask": [False] * 4})
+    centre = of.reference_unnormalize([31872, 31999, 31744, 31745],
+                                      {"q01": [0] * 4, "q99": [1] * 4, "mask": [False] * 4})
     np.testing.assert_allclose(centre, [0.0, -0.99608, 0.99608, 0.99608], atol=1e-5)
 
 
@@ -357,8 +363,8 @@ def test_pixels_equal_openvlas_for_both_kinds_of_checkpoint(ckpt_dir, pretrained
     """A fine-tune crops as run_libero_eval.py does, the base model does not; then the HF processor's pixels."""
     images = scene_images()
     base = load_ours(pretrained_dir)
-    torch.testing.assert_close(base.preprocess(images), of.reference_pixel_values(pretrained_dir, images, center_crop=False),
-                               atol=1e-6, rtol=0)
+    want = of.reference_pixel_values(pretrained_dir, images, center_crop=False)
+    torch.testing.assert_close(base.preprocess(images), want, atol=1e-6, rtol=0)
     ours, ref = model.preprocess(images), of.reference_pixel_values(ckpt_dir, images, center_crop=True)
     levels = (ours - ref)[:, 3:] * 0.5 * 255  # SigLIP's channels: std 0.5, in uint8 levels
     assert levels.abs().max() <= 1 + 1e-3 and (levels.abs() > 0.5).float().mean() < 1e-3  # float32 rounding order only
@@ -442,8 +448,8 @@ def test_pretrained_layout_reads_config_norm_stats(pretrained_dir, reference_act
         model.predict_action(image, INSTRUCTIONS[:1])
     assert model.config.center_crop is False  # the base model acts on the whole frame; fine-tunes crop
     ours = model.predict_action(image, INSTRUCTIONS[:1], unnorm_key="bridge_orig")
-    np.testing.assert_allclose(ours[0], of.reference_unnormalize(reference_actions["uncropped"][0], stats("bridge_orig")),
-                               rtol=0, atol=1e-5)
+    want = of.reference_unnormalize(reference_actions["uncropped"][0], stats("bridge_orig"))
+    np.testing.assert_allclose(ours[0], want, rtol=0, atol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -480,7 +486,8 @@ def test_index_pointing_at_the_wrong_shard_fails_naming_the_key(ckpt_dir, tmp_pa
     shutil.copytree(ckpt_dir, bad)
     index = json.loads((bad / "model.safetensors.index.json").read_text())
     key = "language_model.model.norm.weight"
-    index["weight_map"][key] = next(s for s in sorted(set(index["weight_map"].values())) if s != index["weight_map"][key])
+    shards = sorted(set(index["weight_map"].values()))
+    index["weight_map"][key] = next(s for s in shards if s != index["weight_map"][key])
     (bad / "model.safetensors.index.json").write_text(json.dumps(index))
     with raises_naming(re.escape(key)):
         load_ours(bad)
@@ -494,7 +501,8 @@ def test_edit_checkpoint_keeps_the_index_consistent(ckpt_dir, tmp_path):
                              drop=["projector.fc3.bias"])
     tensors = of.read_checkpoint_tensors(bad)
     index = json.loads((bad / "model.safetensors.index.json").read_text())
-    assert set(tensors) == set(index["weight_map"]) == set(of.read_checkpoint_tensors(ckpt_dir)) - {"projector.fc3.bias"}
+    assert set(tensors) == set(index["weight_map"])
+    assert set(tensors) == set(of.read_checkpoint_tensors(ckpt_dir)) - {"projector.fc3.bias"}
     assert tensors[key].shape == (width + 1,)
     assert index["metadata"]["total_size"] == sum(t.numel() * t.element_size() for t in tensors.values())
     n_before = sum(t.numel() for t in of.read_checkpoint_tensors(ckpt_dir).values())

@@ -25,7 +25,8 @@ def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, cap
             "--curve-trials", "1", *FAST]
     assert table1.main(argv) == 0
     lines = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    assert [(r["row"], r["recipe"], r["seed"], r["steps"]) for r in lines] == [("sft", "sft", 7, 2), ("metavla", "metavla", 7, 2)]
+    assert [(r["row"], r["recipe"], r["seed"], r["steps"]) for r in lines] == [("sft", "sft", 7, 2),
+                                                                               ("metavla", "metavla", 7, 2)]
     sft, meta = lines
     # the second row of the seed read the first row's stage-0 tower
     assert sft["vision_from"] is None and meta["vision_from"] == str(out / "seed7" / "sft" / train.VISION_TOWER)

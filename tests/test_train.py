@@ -193,7 +193,8 @@ def test_a_run_killed_in_its_save_resumes_exactly(toy, tmp_path, monkeypatch, po
         with pytest.raises(Killed):
             run(toy, split, *flags)
     assert metric_steps(split) == [1, 2, 3, 4] and (split / "checkpoint").exists() == (point != "checkpoint")
-    assert torch.load(loading.resolve_path(split / "checkpoint") / "train_state.pt", weights_only=False)["step"] == restored
+    state = torch.load(loading.resolve_path(split / "checkpoint") / "train_state.pt", weights_only=False)
+    assert state["step"] == restored
     assert train.main(["--resume", str(split), "--max-steps", "6"]) == 0
     assert_same_run(straight, split / "checkpoint")
     assert metric_steps(split) == list(range(1, 7))  # each step logged once
@@ -203,7 +204,8 @@ def test_a_run_killed_in_its_save_resumes_exactly(toy, tmp_path, monkeypatch, po
 def test_lora_trains_only_adapters_and_mar(toy, tmp_path):
     ckpt = run(toy, tmp_path, "--recipe", "metavla", "--lora-rank", "4", "--max-steps", "2", "--lr", "1e-2")
     cfg = train.TrainConfig(recipe="metavla", lora_rank=4, seed=7, data=str(toy))
-    start = train.build_model(cfg, True, {}, "cpu", toy_curriculum.text_tokenizer(*train.load_suites(cfg, tiny=True))).state_dict()
+    tokenizer = toy_curriculum.text_tokenizer(*train.load_suites(cfg, tiny=True))
+    start = train.build_model(cfg, True, {}, "cpu", tokenizer).state_dict()
     end = weights(ckpt)
     assert start.keys() == end.keys()
     changed = {k for k in start if not torch.equal(start[k], end[k])}
@@ -214,7 +216,8 @@ def test_lora_trains_only_adapters_and_mar(toy, tmp_path):
     assert "mar_head.weight" in changed and "llm.lm_head.weight" not in changed
     model = mv.MetaVLA.from_pretrained(ckpt)  # the LoRA checkpoint reloads as it is
     assert model.config.lora_rank == 4
-    merged = run(toy, tmp_path / "merged", "--recipe", "metavla", "--lora-rank", "4", "--max-steps", "1", "--merge-lora")
+    merged = run(toy, tmp_path / "merged", "--recipe", "metavla", "--lora-rank", "4", "--max-steps", "1",
+                 "--merge-lora")
     assert mv.MetaVLA.from_pretrained(merged).config.lora_rank == 0
     assert not any("lora" in k for k in weights(merged))
 
@@ -255,7 +258,8 @@ def test_non_finite_weights_are_never_saved(toy, tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     assert train.main(FAST + ["--data", str(toy), "--out", str(out), "--max-steps", "2"]) == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
-    assert line.startswith("train.py: error: step 2: the weights hold NaN or infinite values (") and "without saving" in line
+    assert line.startswith("train.py: error: step 2: the weights hold NaN or infinite values (")
+    assert "without saving" in line
     assert not (out / "checkpoint").exists()
 
 
@@ -329,7 +333,8 @@ def assert_ranks_fail_in_one_line(done, expected: dict):
     had not printed yet prints nothing: at least one line, each an expected one. Rank 0's progress bar returns
     the cursor without a newline, so another rank's line may start after it on the same line."""
     assert done.returncode != 0
-    assert f'File "{ROOT / "train.py"}"' not in done.stderr and "Connection closed" not in done.stderr, done.stderr[-3000:]
+    assert f'File "{ROOT / "train.py"}"' not in done.stderr, done.stderr[-3000:]
+    assert "Connection closed" not in done.stderr, done.stderr[-3000:]
     lines = re.findall(r"train\.py: error: [^\r\n]*", done.stderr)
     want = {f"train.py: error: rank {r}: {line}" for r, line in expected.items()}
     assert lines and len(lines) == len(set(lines)) and set(lines) <= want, (lines, done.stderr[-3000:])
@@ -338,7 +343,8 @@ def assert_ranks_fail_in_one_line(done, expected: dict):
 def test_bad_data_under_torchrun_fails_each_rank_in_one_line(tmp_path):
     """Every rank checks the data before the process group exists: each fails in one line, none in the
     connection errors of a rank that waited for another."""
-    done = torchrun(tmp_path, ["--tiny", "--data", "/nonexistent/libero", "--out", str(tmp_path / "run"), "--device", "cpu"])
+    done = torchrun(tmp_path, ["--tiny", "--data", "/nonexistent/libero", "--out", str(tmp_path / "run"),
+                               "--device", "cpu"])
     line = "--data /nonexistent/libero: no such directory (expected one sub-directory of *_demo.hdf5 files per suite)"
     assert_ranks_fail_in_one_line(done, {0: line, 1: line})
 
@@ -527,7 +533,8 @@ def test_stage_0_learns_where_things_are(toy):
     for steps in (1, 80):
         torch.manual_seed(0)
         model = mv.MetaVLA(mv.MetaVLAConfig.tiny())
-        errors.append(toy_curriculum.pretrain_vision(model, suites, dataclasses.replace(cfg, vision_steps=steps), show=False))
+        errors.append(toy_curriculum.pretrain_vision(model, suites, dataclasses.replace(cfg, vision_steps=steps),
+                                                     show=False))
     assert errors[1]["vision_found"] > errors[0]["vision_found"] + 0.2
     assert errors[1]["vision_gripper_px"] < 0.5 * errors[0]["vision_gripper_px"]
     assert errors[1]["vision_object_px"] < 0.5 * errors[0]["vision_object_px"]
@@ -541,7 +548,8 @@ def test_stage_1_learns_where_the_gripper_should_go(toy):
     errors = []
     for steps in (1, 300):
         model = train.build_model(cfg, True, {}, "cpu", tokenizer)
-        errors.append(toy_curriculum.pretrain_grounding(model, suites, dataclasses.replace(cfg, ground_steps=steps), show=False))
+        errors.append(toy_curriculum.pretrain_grounding(model, suites, dataclasses.replace(cfg, ground_steps=steps),
+                                                        show=False))
     assert errors[1]["ground_px"] < 0.5 * errors[0]["ground_px"]
 
 
@@ -576,7 +584,8 @@ def test_the_tiny_run_reads_text_in_word_pieces(toy, tmp_path):
     head = "\u2581In:\u2581What\u2581action\u2581should\u2581the\u2581robot\u2581take\u2581to"
     words = ["\u2581put", "\u2581the", "\u2581left", "\u2581bowl", "\u2581on", "\u2581the", "\u2581plate"]
     assert pieces == [head, *words, "?\nOut:", "\u2581"]
-    assert model.tokenizer.decode(ids[1:]) == "In: What action should the robot take to put the left bowl on the plate?\nOut: "
+    want = "In: What action should the robot take to put the left bowl on the plate?\nOut: "
+    assert model.tokenizer.decode(ids[1:]) == want
     assert train.main(["--resume", str(tmp_path), "--max-steps", "2"]) == 0
     again = mv.MetaVLA.from_pretrained(ckpt)
     assert again.tokenizer.model_proto == model.tokenizer.model_proto
@@ -640,7 +649,8 @@ def test_every_dataset_a_batch_draws_from_has_plans(toy):
     """train.run_plans: SFT draws from the auxiliary tasks too (a side view, a bimanual task: its first arm's plan),
     MetaVLA from the target suites only."""
     for recipe in ("sft", "metavla"):
-        cfg = train.TrainConfig(data=str(toy), recipe=recipe, aux="1single+1bimanual", plan_tokens=5, context_fraction=0.5)
+        cfg = train.TrainConfig(data=str(toy), recipe=recipe, aux="1single+1bimanual", plan_tokens=5,
+                                context_fraction=0.5)
         suites, aux = train.load_suites(cfg, tiny=True)
         bank, _ = train.make_banks(cfg, suites, aux, 0, 1)
         model = train.build_model(cfg, True, {}, "cpu", toy_curriculum.text_tokenizer(suites, aux))
@@ -659,7 +669,8 @@ def test_a_tiny_run_names_its_plan_before_acting(toy, tmp_path):
     model = mv.MetaVLA.from_pretrained(ckpt)
     assert model.config.plan_tokens == 5
     image = np.zeros((64, 64, 3), np.uint8)
-    action, plan = model.predict_action(image, "put the red box in the basket", unnorm_key="toy_object", return_plan=True)
+    action, plan = model.predict_action(image, "put the red box in the basket", unnorm_key="toy_object",
+                                        return_plan=True)
     assert action.shape == (7,) and plan.shape == (5,) and plan.dtype.kind == "i"  # token ids, not decoded values
     plain = run(toy, tmp_path / "plain", "--plan-tokens", "0", "--max-steps", "1")
     assert "plan_loss" not in (tmp_path / "plain" / "metrics.jsonl").read_text()
@@ -674,8 +685,8 @@ def test_a_plan_names_the_kind_by_the_instructions_own_word_piece(toy):
     suites, aux = train.load_suites(cfg, tiny=True)
     tokenizer = toy_curriculum.text_tokenizer(suites, aux)
     model = train.build_model(cfg, True, {}, "cpu", tokenizer)
-    red_box, basket, here = (tokenizer.sp.piece_to_id(p) for p in (toy_curriculum.kind_piece("red box"), toy_curriculum.kind_piece("basket"),
-                                                                     toy_curriculum.HERE_PIECE))
+    pieces = (toy_curriculum.kind_piece("red box"), toy_curriculum.kind_piece("basket"), toy_curriculum.HERE_PIECE)
+    red_box, basket, here = (tokenizer.sp.piece_to_id(p) for p in pieces)
     assert {red_box, basket} <= set(mv.prompt_ids(tokenizer, "put the red box in the basket"))
     kind = np.array([toy_world.KIND_ID["red box"], toy_world.KIND_ID["basket"], -1])
     plans = toy_curriculum.Plans(np.zeros((3, 2), np.float32), np.full((3, 2), 0.5, np.float32), kind)
@@ -705,7 +716,8 @@ def test_metavla_on_an_openvla_checkpoint_with_lora(toy, tmp_path):
     assert model.mar is not None and model.config.lora_rank == 0 and model.config.tokenizer == "sentencepiece"
     bench = toy_world.toy_benchmark("toy_object")
     obs = bench.make_env(0).set_init_state(bench.get_task_init_states(0)[0])
-    assert model.predict_action(obs["agentview_image"][::-1, ::-1], bench.get_task(0).language, "toy_object").shape == (7,)
+    action = model.predict_action(obs["agentview_image"][::-1, ::-1], bench.get_task(0).language, "toy_object")
+    assert action.shape == (7,)
 
 
 def test_a_model_trained_on_random_crops_acts_on_the_centre_crop(tmp_path):
@@ -783,7 +795,8 @@ def test_vision_from_reads_stage_zeros_tower_instead_of_training_it(toy, tmp_pat
     wrong = dict(saved)
     wrong[next(iter(wrong))] = torch.zeros(3)
     loading.save_tensors(wrong, tmp_path / "wrong.safetensors")
-    for path, message in ((tmp_path / "wrong.safetensors", "not this model's tower"), (tmp_path / "none", "no such file")):
+    for path, message in ((tmp_path / "wrong.safetensors", "not this model's tower"),
+                          (tmp_path / "none", "no such file")):
         code = train.main(FAST + ["--data", str(toy), "--out", str(tmp_path / "c"), "--vision-from", str(path)])
         err = capsys.readouterr().err.strip().splitlines()[-1]
         assert code == 2 and f"--vision-from {path}: {message}" in err and not (tmp_path / "c").exists()
