@@ -5,7 +5,8 @@ Read top to bottom:
   2. `MetaVLA`: vision -> projector -> [BOS, patches, prompt, actions, EOS] -> Llama -> [h ; m] -> LM head, with
      the loss and metrics of OpenVLA's fine-tuning script, the context memory and batched `predict_action`
   3. tokenising a batch: OpenVLA's prompt, the plan, the action bins and EOS, and the labels
-  4. MAR's per-position reading: the decoded positions' hidden states and each position's W_m m
+  4. MAR's memory of the context pairs, and the per-position reading: the decoded positions' hidden states and
+     each position's W_m m
   5. the loss's pieces and OpenVLA's metrics
   6. acting: greedy decoding with the KV cache, and the statistics an action is un-normalised with
   7. taking the context apart (evaluate.py --mar off, --context shuffled)
@@ -34,6 +35,7 @@ import torch.nn.functional as F
 import anp
 import loading
 import openvla_hf
+# OpenVLA's modules, which MetaVLA assembles; callers also find them here, as metavla.Llama, metavla.ActionTokenizer, ...
 from backbone import (PROMPT, ActionTokenizer, ByteTokenizer, KVCache, Llama, LlamaConfig, Projector,  # noqa: F401
                       SentencePieceTokenizer, ViT, ViTConfig, apply_lora, merge_lora, prompt_ids, train_sentencepiece)
 
@@ -498,7 +500,7 @@ def token_rows(tokenizer, action_tokenizer: ActionTokenizer, config: MetaVLAConf
 
 
 # ----------------------------------------------------------------------------------------------------
-# 4. MAR's per-position reading (docs/design.md, "MAR's reading"): anp.PerPositionMAR's inputs and its W_m m
+# 4. MAR's memory, and the per-position reading (docs/design.md, "MAR's reading"): PerPositionMAR's inputs, W_m m
 
 
 def encode_memory(model: MetaVLA) -> anp.MARMemory:
