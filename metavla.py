@@ -35,7 +35,7 @@ import torch.nn.functional as F
 import anp
 import loading
 import openvla_hf
-# OpenVLA's modules, which MetaVLA assembles; callers also find them here, as metavla.Llama, metavla.ActionTokenizer, ...
+# OpenVLA's modules, which MetaVLA assembles; callers also find them here (metavla.Llama, metavla.ActionTokenizer)
 from backbone import (PROMPT, ActionTokenizer, ByteTokenizer, KVCache, Llama, LlamaConfig, Projector,  # noqa: F401
                       SentencePieceTokenizer, ViT, ViTConfig, apply_lora, merge_lora, prompt_ids, train_sentencepiece)
 
