@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import statistics
 import sys
 import time
@@ -67,7 +68,9 @@ def parse_args(argv=None):
     p = evaluate.OneLineParser(prog="controls.py", description=__doc__.split("\n")[0],
                                formatter_class=argparse.RawDescriptionHelpFormatter,
                                epilog="Any other flag is train.py's, given to every run (e.g. --max-steps 200).")
-    p.add_argument("--world", required=True, choices=tuple(WORLD_FLAGS), help="which world's table")
+    p.add_argument("--world", choices=tuple(WORLD_FLAGS), help="which world's table")
+    p.add_argument("--mar-alone", action="store_true", help="instead: MAR alone on synthetic sets with a hidden sign, "
+                   "over sets per step, K and lr (MAR_ALONE_GRID; about 15 min on 2 cores)")
     p.add_argument("--seeds", default=SEEDS, help=f"comma-separated training seeds (default {SEEDS})")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows (default all: {', '.join(ROWS)})")
     p.add_argument("--out", help="the table's directory (default runs/controls/WORLD)")
@@ -75,29 +78,20 @@ def parse_args(argv=None):
     p.add_argument("--facts", type=int, default=0, help="evaluate under the first N evaluation facts only (a reduced "
                    "table; default 0: all)")
     args, train_flags = p.parse_known_args(argv)
-    try:
-        args.seeds = [int(s) for s in args.seeds.split(",")]
-    except ValueError:
-        raise ControlsError(f"--seeds {args.seeds}: expected comma-separated integers, e.g. 7,8,9") from None
-    args.rows = args.rows.split(",")
-    unknown = [r for r in args.rows if r not in ROWS]
-    if unknown:
-        raise ControlsError(f"--rows: unknown row {unknown[0]!r}, expected some of {', '.join(ROWS)}")
+    if args.mar_alone:
+        if train_flags or args.world:
+            raise ControlsError(f"--mar-alone takes no --world or train.py flags, got {' '.join(train_flags) or '--world'}")
+        args.out = Path(args.out or "runs/controls")
+        return args, []
+    if not args.world:
+        raise ControlsError("give --world hidden-embodiment or --world hidden-goal (or --mar-alone)")
     if args.trials < 1 or args.facts < 0:
         raise ControlsError(f"--trials {args.trials}, --facts {args.facts}: expected 1 or more, and 0 (all) or more")
     args.out = Path(args.out or f"runs/controls/{args.world}")
     fixed = {"--recipe", "--world", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
              "--mar-reading", "--mar-attentive", "--no-mar-attentive", "--eval-trials"}
-    clash = [f for f in train_flags if f.split("=")[0] in fixed]
-    if clash:
-        raise ControlsError(f"{clash[0]}: the table sets it for each run; give the other train.py flags only")
-    for name in args.rows:  # train.py's own checks of every run's flags, before the first run starts
-        try:
-            train.parse_args(run_argv(args, name, args.seeds[0], args.out / "check", train_flags))
-        except SystemExit:
-            raise ControlsError(f"train.py refuses the flags {' '.join(train_flags)} (see python train.py --help)") from None
-        except train.TrainError as e:
-            raise ControlsError(f"row {name}: {e}") from None
+    table1.check_table_flags(args, ROWS, train_flags, fixed,
+                             lambda name, seed, out: run_argv(args, name, seed, out, train_flags))
     return args, train_flags
 
 
@@ -212,6 +206,64 @@ def latent_probe(line: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------------
+# MAR alone, as MetaVLA fuses it: why one shared fact per step is hard to learn to read
+#
+# Synthetic sets of 64 context pairs and 32 targets, y = c tanh(M x) with x (16-D) ~ N(0, I) and a hidden sign c
+# per set; the head is p = base(x_T) + W_m m with W_m zero-initialised, the shape of [h ; m] into the LM head.
+# A VLA batch is one target set with one memory, so each step sees one c (sets 1), kept for K steps (a window);
+# the ANP's own training (the GP demo) takes many sets per step.
+
+MAR_ALONE_GRID = [(sets, K, lr) for sets, K in ((8, 1), (1, 1), (1, 10), (1, 200)) for lr in (1e-4, 3e-4, 1e-3)]
+
+
+def hidden_sign_sets(n, M, generator, Nc=64, Nt=32, c=None):
+    """n sets: x (n, Nc + Nt, x_dim), y (n, Nc + Nt, 2) = c tanh(M x), c (n,) the hidden signs (random if None)."""
+    x = torch.randn(n, Nc + Nt, M.shape[1], generator=generator)
+    c = torch.randint(2, (n,), generator=generator) * 2 - 1.0 if c is None else c
+    return x, torch.tanh(x @ M.T) * c[:, None, None], c
+
+
+def mar_alone(sets: int, K: int, lr: float, steps: int = 3000, seed: int = 0, x_dim: int = 16, hidden: int = 64,
+              Nc: int = 64, Nt: int = 32) -> dict:
+    """Fit MAR + base + W_m for `steps` Adam steps, `sets` sets per step, the signs redrawn every K steps; -> the
+    normalised MSE (MSE / var y: 1 = the sign not read) with the matched context, the context's actions shuffled
+    across its pairs, and the context of the other sign."""
+    import anp
+
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    M = torch.randn(2, x_dim, generator=g) * 2 / x_dim ** 0.5  # tanh(M x) spread over (-1, 1)
+    mar, base = anp.MAR(x_dim, y_dim=2, hidden=hidden, n_heads=4), anp.MLP(x_dim, hidden, 2, 3)
+    W_m = torch.nn.Linear(mar.out_dim, 2, bias=False)
+    torch.nn.init.zeros_(W_m.weight)
+    opt = torch.optim.Adam([*mar.parameters(), *base.parameters(), *W_m.parameters()], lr=lr)
+
+    def predict(x, y_C):
+        return torch.stack([base(x[s, Nc:]) + W_m(mar(x[s, Nc:], mar.encode_context(x[s, :Nc], y_C[s], None))[0])
+                            for s in range(len(x))])
+
+    c = None
+    for step in range(steps):
+        if step % K == 0:
+            c = torch.randint(2, (sets,), generator=g) * 2 - 1.0
+        x, y, _ = hidden_sign_sets(sets, M, g, Nc, Nt, c=c)
+        loss = (predict(x, y[:, :Nc]) - y[:, Nc:]).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        x, y, c = hidden_sign_sets(64, M, g, Nc, Nt)
+        var = y[:, Nc:].var()
+        other = -y[:, :Nc]  # the same frames under the other sign
+
+        def nmse(y_C):
+            return round(float((predict(x, y_C) - y[:, Nc:]).pow(2).mean() / var), 3)
+
+        return {"sets": sets, "K": K, "lr": lr, "steps": steps, "matched": nmse(y[:, :Nc]),
+                "shuffled": nmse(y[:, :Nc][:, torch.randperm(Nc, generator=g)]), "mismatched": nmse(other)}
+
+
+# ----------------------------------------------------------------------------------------------------
 # The table
 
 
@@ -305,9 +357,32 @@ def chart(args, lines: list, png: Path) -> None:
     plt.close(fig)
 
 
+def run_mar_alone(args) -> str:
+    """MAR_ALONE_GRID, resumable: OUT/mar_alone.jsonl keeps each finished setting. -> a markdown table."""
+    path = args.out / "mar_alone.jsonl"
+    args.out.mkdir(parents=True, exist_ok=True)
+    done = {(r["sets"], r["K"], r["lr"]): r for r in (loading.read_jsonl(path) if path.exists() else [])}
+    for key in MAR_ALONE_GRID:
+        if key not in done:
+            print(f"controls: MAR alone, {key[0]} set(s) per step, K {key[1]}, lr {key[2]}", file=sys.stderr)
+            done[key] = mar_alone(*key)
+            with open(path, "a") as f:
+                f.write(json.dumps(done[key]) + "\n")
+    text = ["| sets per step | K | lr | matched | shuffled | mismatched |", "|" + " --- |" * 6]
+    text += [f"| {r['sets']} | {r['K']} | {r['lr']:g} | {r['matched']} | {r['shuffled']} | {r['mismatched']} |"
+             for r in (done[k] for k in MAR_ALONE_GRID)]
+    return "\n".join(text + ["", f"MSE / var(y) after {done[MAR_ALONE_GRID[0]]['steps']} Adam steps (1: the sign not "
+                                  "read; 4: the other sign read)."]) + "\n"
+
+
 def main(argv=None) -> int:
     try:
         args, train_flags = parse_args(argv)
+        if args.mar_alone:
+            text = run_mar_alone(args)
+            (args.out / "mar_alone.md").write_text(text)
+            print(text)
+            return 0
         lines = run_table(args, train_flags)
     except (ControlsError, table1.TableError) as e:
         sys.stderr.write(f"controls.py: error: {e}\n")

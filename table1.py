@@ -75,29 +75,35 @@ def parse_args(argv=None):
                    "at this many evenly spaced steps, the last at the end (default 4)")
     p.add_argument("--curve-trials", type=int, default=2, help="trials per task at each of those points (default 2)")
     args, train_flags = p.parse_known_args(argv)
+    if args.curve_points < 1:
+        raise TableError(f"--curve-points {args.curve_points}: expected 1 or more")
+    fixed = {"--recipe", "--aux", "--aux-data", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
+             "--mar-reading", "--eval-every", "--curve-trials"}
+    check_table_flags(args, ROWS, train_flags, fixed, lambda name, seed, out: run_argv(args, name, seed, out, train_flags))
+    return args, train_flags
+
+
+def check_table_flags(args, rows: dict, train_flags: list, fixed: set, argv_of) -> None:
+    """A table command's --seeds and --rows, parsed in place, and train.py's own checks of every run's flags
+    (`argv_of(row, seed, out)`), before the first run starts; flags in `fixed` are the table's to set."""
     try:
         args.seeds = [int(s) for s in args.seeds.split(",")]
     except ValueError:
         raise TableError(f"--seeds {args.seeds}: expected comma-separated integers, e.g. 7,8,9") from None
-    if args.curve_points < 1:
-        raise TableError(f"--curve-points {args.curve_points}: expected 1 or more")
     args.rows = args.rows.split(",")
-    unknown = [r for r in args.rows if r not in ROWS]
+    unknown = [r for r in args.rows if r not in rows]
     if unknown:
-        raise TableError(f"--rows: unknown row {unknown[0]!r}, expected some of {', '.join(ROWS)}")
-    fixed = {"--recipe", "--aux", "--aux-data", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
-             "--mar-reading", "--eval-every", "--curve-trials"}
+        raise TableError(f"--rows: unknown row {unknown[0]!r}, expected some of {', '.join(rows)}")
     clash = [f for f in train_flags if f.split("=")[0] in fixed]
     if clash:
         raise TableError(f"{clash[0]}: the table sets it for each run; give the other train.py flags only")
-    for name in args.rows:  # train.py's own checks of every run's flags, before the first run starts
+    for name in args.rows:
         try:
-            train.parse_args(run_argv(args, name, args.seeds[0], Path(args.out) / "check", train_flags))
+            train.parse_args(argv_of(name, args.seeds[0], Path(args.out) / "check"))
         except SystemExit:
             raise TableError(f"train.py refuses the flags {' '.join(train_flags)} (see python train.py --help)") from None
         except train.TrainError as e:
             raise TableError(f"row {name}: {e}") from None
-    return args, train_flags
 
 
 def run_dir(out: Path, name: str, seed: int) -> Path:

@@ -273,47 +273,6 @@ def test_attention_weights_are_the_softmax_that_weighs_the_values():
     assert (a[:, :5] - 0.2).abs().max() > 1e-4  # not uniform over the 5 real pairs, even at initialisation
 
 
-def hidden_sign_sets(n, x_dim, M, generator, Nc=32, Nt=16):
-    """n synthetic sets: y = c tanh(M x) with one hidden sign c per set, so that only the context pairs tell c;
-    -> x (n, Nc + Nt, x_dim), y (n, Nc + Nt, 2). tanh(M x) is odd in x, so y's values alone show no c."""
-    x = torch.randn(n, Nc + Nt, x_dim, generator=generator)
-    c = torch.randint(2, (n, 1, 1), generator=generator) * 2 - 1.0
-    return x, torch.tanh(x @ M.T) * c
-
-
-def test_mar_reads_a_hidden_sign_from_its_context(one_thread):
-    """MAR fused as MetaVLA fuses it, p = base(x_T) + W_m m with W_m zero-initialised, fitted for 300 Adam steps on
-    sets whose sign only the context pairs show, each step 8 sets with their own signs. Matched with its own context
-    it predicts y; given the same context with its actions moved to other pairs (as evaluate.py --context shuffled
-    does), it cannot."""
-    g = torch.Generator().manual_seed(0)
-    torch.manual_seed(0)
-    x_dim, Nc = 8, 32
-    M = torch.randn(2, x_dim, generator=g) / x_dim ** 0.5 * 2
-    mar = anp.MAR(x_dim, y_dim=2, hidden=32, n_heads=2)
-    base = anp.MLP(x_dim, 32, 2, 2)
-    W_m = torch.nn.Linear(mar.out_dim, 2, bias=False)
-    torch.nn.init.zeros_(W_m.weight)
-    opt = torch.optim.Adam([*mar.parameters(), *base.parameters(), *W_m.parameters()], lr=1e-3)
-
-    def predict(x, y_C):  # one memory per set, its targets reading it
-        return torch.stack([base(x[s, Nc:]) + W_m(mar(x[s, Nc:], mar.encode_context(x[s, :Nc], y_C[s], None))[0])
-                            for s in range(len(x))])
-
-    for _ in range(300):
-        x, y = hidden_sign_sets(8, x_dim, M, g)
-        loss = (predict(x, y[:, :Nc]) - y[:, Nc:]).pow(2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    with torch.no_grad():
-        x, y = hidden_sign_sets(64, x_dim, M, g)
-        var = y[:, Nc:].var()
-        matched = (predict(x, y[:, :Nc]) - y[:, Nc:]).pow(2).mean() / var
-        shuffled = (predict(x, y[:, :Nc][:, torch.randperm(Nc, generator=g)]) - y[:, Nc:]).pow(2).mean() / var
-    assert matched < 0.25 and shuffled > 0.75, (matched, shuffled)  # MSE / var(y): 1 = the sign not read
-
-
 def test_the_np_gives_every_target_of_a_set_the_same_m():
     """attentive=False: r_T = mean_i r_Ci, whatever x_T; so W_m m adds one vector to every target of a set, and
     cannot flip a function of x_T as the sign above does (the ANP's cross-attention output depends on x_T)."""

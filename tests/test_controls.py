@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 import data
 import evaluate
@@ -27,6 +28,25 @@ def world_run(world, toy, K=3, recipe="metavla"):
                             context_fraction=0.5, seed=3)
     suites, aux = train.load_suites(cfg, tiny=False)
     return cfg, suites, *train.make_banks(cfg, suites, aux, 0, 1)
+
+
+@pytest.fixture
+def one_thread():  # small matmuls: threads spend more on keeping in step than they save
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_mar_reads_a_hidden_sign_from_its_context(one_thread):
+    """MAR fused as MetaVLA fuses it, p = base(x_T) + W_m m with W_m zero-initialised, fitted for 300 Adam steps on
+    sets whose sign only the context pairs show, each step 8 sets with their own signs (controls.mar_alone). Matched
+    with its own context it predicts y; given the same context with its actions moved to other pairs (as evaluate.py
+    --context shuffled does), or the other sign's, it cannot."""
+    import controls
+
+    r = controls.mar_alone(sets=8, K=1, lr=1e-3, steps=300, x_dim=8, hidden=32, Nc=32, Nt=16)
+    assert r["matched"] < 0.25 and r["shuffled"] > 0.75 and r["mismatched"] > 2, r  # 1: the sign not read
 
 
 def test_facts_parse_name_and_mismatch():

@@ -187,6 +187,16 @@ def test_text_config_is_the_converters(ckpt_dir):
     assert text == {"model_type": "llama", "pad_token_id": 32000, "torch_dtype": "bfloat16", "vocab_size": 32064}
 
 
+def assert_logits_match_the_reference(model, ckpt_dir, info, seed, instruction):
+    """Our logits against OpenVLA's reference composition of the same checkpoint, on random pixels."""
+    g = torch.Generator().manual_seed(seed)
+    pv = torch.randn(1, 6, info["image_size"], info["image_size"], generator=g)
+    ids = torch.tensor([of.reference_prompt_ids(ckpt_dir, instruction)])
+    with torch.no_grad():
+        ours = model(pv, ids).logits.float()
+    torch.testing.assert_close(ours, of.reference_forward(ckpt_dir, pv, ids), rtol=0, atol=1e-3)
+
+
 def test_a_fully_written_text_config_with_grouped_query_attention_loads(tmp_path):
     """A config that names every field (a later transformers writes them all) loads too, GQA included."""
     info = of.make_openvla_checkpoint(tmp_path / "full", seed=1, llm_hidden=64, llm_heads=4, llm_kv_heads=2,
@@ -195,12 +205,7 @@ def test_a_fully_written_text_config_with_grouped_query_attention_loads(tmp_path
     assert (text["num_attention_heads"], text["num_key_value_heads"], text["hidden_size"]) == (4, 2, 64)
     model = load_ours(tmp_path / "full")
     assert (model.config.llm.heads, model.config.llm.kv_heads, model.config.llm.hidden) == (4, 2, 64)
-    g = torch.Generator().manual_seed(5)
-    pv = torch.randn(1, 6, info["image_size"], info["image_size"], generator=g)
-    ids = torch.tensor([of.reference_prompt_ids(tmp_path / "full", INSTRUCTIONS[0])])
-    with torch.no_grad():
-        ours = model(pv, ids).logits.float()
-    torch.testing.assert_close(ours, of.reference_forward(tmp_path / "full", pv, ids), rtol=0, atol=1e-3)
+    assert_logits_match_the_reference(model, tmp_path / "full", info, seed=5, instruction=INSTRUCTIONS[0])
 
 
 def test_a_text_config_as_openvlas_save_pretrained_writes_it_loads_with_its_own_sizes(tmp_path):
@@ -214,12 +219,7 @@ def test_a_text_config_as_openvlas_save_pretrained_writes_it_loads_with_its_own_
     with pytest.warns(UserWarning, match=r"text_config 'num_attention_heads' is 4, llm_backbone_id 'llama2-7b-pure' has 32"):
         model = load_ours(tmp_path / "saved")
     assert (model.config.llm.heads, model.config.llm.layers, model.config.llm.hidden) == (4, 3, 64)
-    g = torch.Generator().manual_seed(6)
-    pv = torch.randn(1, 6, info["image_size"], info["image_size"], generator=g)
-    ids = torch.tensor([of.reference_prompt_ids(tmp_path / "saved", INSTRUCTIONS[1])])
-    with torch.no_grad():
-        ours = model(pv, ids).logits.float()
-    torch.testing.assert_close(ours, of.reference_forward(tmp_path / "saved", pv, ids), rtol=0, atol=1e-3)
+    assert_logits_match_the_reference(model, tmp_path / "saved", info, seed=6, instruction=INSTRUCTIONS[1])
 
 
 def test_the_released_minimal_text_config_loads_without_a_warning(ckpt_dir):
