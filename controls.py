@@ -70,7 +70,7 @@ def parse_args(argv=None):
                                epilog="Any other flag is train.py's, given to every run (e.g. --max-steps 200).")
     p.add_argument("--world", choices=tuple(WORLD_FLAGS), help="which world's table")
     p.add_argument("--mar-alone", action="store_true", help="instead: MAR alone on synthetic sets with a hidden sign, "
-                   "over sets per step, K and lr (MAR_ALONE_GRID; about 15 min on 2 cores)")
+                   "over sets per step, K and lr (MAR_ALONE_GRID; about 25 min on 2 cores)")
     p.add_argument("--seeds", default=SEEDS, help=f"comma-separated training seeds (default {SEEDS})")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows (default all: {', '.join(ROWS)})")
     p.add_argument("--out", help="the table's directory (default runs/controls/WORLD)")
@@ -213,7 +213,9 @@ def latent_probe(line: dict) -> dict:
 # A VLA batch is one target set with one memory, so each step sees one c (sets 1), kept for K steps (a window);
 # the ANP's own training (the GP demo) takes many sets per step.
 
-MAR_ALONE_GRID = [(sets, K, lr) for sets, K in ((8, 1), (1, 1), (1, 10), (1, 200)) for lr in (1e-4, 3e-4, 1e-3)]
+MAR_ALONE_GRID = [(sets, K, lr, seed) for sets, K, seeds in ((8, 1, (0,)), (1, 1, (0, 1, 2)), (1, 10, (0, 1, 2)),
+                                                             (1, 200, (0,)))
+                  for lr in (1e-4, 3e-4, 1e-3) for seed in seeds]
 
 
 def hidden_sign_sets(n, M, generator, Nc=64, Nt=32, c=None):
@@ -361,18 +363,23 @@ def run_mar_alone(args) -> str:
     """MAR_ALONE_GRID, resumable: OUT/mar_alone.jsonl keeps each finished setting. -> a markdown table."""
     path = args.out / "mar_alone.jsonl"
     args.out.mkdir(parents=True, exist_ok=True)
-    done = {(r["sets"], r["K"], r["lr"]): r for r in (loading.read_jsonl(path) if path.exists() else [])}
+    done = {(r["sets"], r["K"], r["lr"], r["seed"]): r for r in (loading.read_jsonl(path) if path.exists() else [])}
     for key in MAR_ALONE_GRID:
         if key not in done:
-            print(f"controls: MAR alone, {key[0]} set(s) per step, K {key[1]}, lr {key[2]}", file=sys.stderr)
-            done[key] = mar_alone(*key)
+            print(f"controls: MAR alone, {key[0]} set(s) per step, K {key[1]}, lr {key[2]}, seed {key[3]}",
+                  file=sys.stderr)
+            sets, K, lr, seed = key
+            done[key] = {**mar_alone(sets, K, lr, seed=seed), "seed": seed}
             with open(path, "a") as f:
                 f.write(json.dumps(done[key]) + "\n")
     text = ["| sets per step | K | lr | matched | shuffled | mismatched |", "|" + " --- |" * 6]
-    text += [f"| {r['sets']} | {r['K']} | {r['lr']:g} | {r['matched']} | {r['shuffled']} | {r['mismatched']} |"
-             for r in (done[k] for k in MAR_ALONE_GRID)]
-    return "\n".join(text + ["", f"MSE / var(y) after {done[MAR_ALONE_GRID[0]]['steps']} Adam steps (1: the sign not "
-                                  "read; 4: the other sign read)."]) + "\n"
+    for setting in dict.fromkeys(k[:3] for k in MAR_ALONE_GRID):
+        runs = [done[k] for k in MAR_ALONE_GRID if k[:3] == setting]
+        text.append(f"| {setting[0]} | {setting[1]} | {setting[2]:g} | "
+                    + " | ".join(" / ".join(f"{r[m]:.3f}" for r in runs) for m in ("matched", "shuffled", "mismatched"))
+                    + " |")
+    return "\n".join(text + ["", f"MSE / var(y) after {runs[0]['steps']} Adam steps, one figure per seed (1: the sign "
+                                  "not read; 4: the other sign read)."]) + "\n"
 
 
 def main(argv=None) -> int:
