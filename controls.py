@@ -57,11 +57,7 @@ EVALUATIONS = {"mismatched": "a memory drawn under another fact", "shuffled": "t
                "mar-off": "without MAR (--mar off)"}
 ATTENTION_FACTS = 4  # hidden-goal: memories (facts) the attention share is averaged over
 PROBE_DRAWS = 8  # hidden-embodiment, stochastic row: memories per transform for the probe
-SEEDS = "7,8,9"
-
-
-class ControlsError(ValueError):
-    """A bad flag; printed as one line."""
+SEEDS = table1.SEEDS
 
 
 def parse_args(argv=None):
@@ -80,13 +76,13 @@ def parse_args(argv=None):
     args, train_flags = p.parse_known_args(argv)
     if args.mar_alone:
         if train_flags or args.world:
-            raise ControlsError(f"--mar-alone takes no --world or train.py flags, got {' '.join(train_flags) or '--world'}")
+            raise table1.TableError(f"--mar-alone takes no --world or train.py flags, got {' '.join(train_flags) or '--world'}")
         args.out = Path(args.out or "runs/controls")
         return args, []
     if not args.world:
-        raise ControlsError("give --world hidden-embodiment or --world hidden-goal (or --mar-alone)")
+        raise table1.TableError("give --world hidden-embodiment or --world hidden-goal (or --mar-alone)")
     if args.trials < 1 or args.facts < 0:
-        raise ControlsError(f"--trials {args.trials}, --facts {args.facts}: expected 1 or more, and 0 (all) or more")
+        raise table1.TableError(f"--trials {args.trials}, --facts {args.facts}: expected 1 or more, and 0 (all) or more")
     args.out = Path(args.out or f"runs/controls/{args.world}")
     fixed = {"--recipe", "--world", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
              "--mar-reading", "--mar-attentive", "--no-mar-attentive", "--eval-trials"}
@@ -318,6 +314,10 @@ def markdown(args, lines: list) -> str:
         text.append(f"| {ROWS[name][0]} | " + " | ".join(cells) + " |")
     seeds = sorted({line["seed"] for line in lines})
     hours = sum(line["wall_seconds"] for line in lines) / 3600
+    text += ["", "Columns: matched, a memory drawn under the environment's fact; "
+             + "; ".join(f"{k}, {v}" for k, v in EVALUATIONS.items())
+             + (f"; held-out, {toy_controls.HELD_OUT} with a memory drawn under it" if "held-out" in columns else "")
+             + "."]
     text += ["", f"Closed-loop success in %, mean over seeds {', '.join(map(str, seeds))} (min-max); {args.trials} trials "
                  f"per task and fact; {lines[0]['steps']} steps per run; {hours:.1f} h of training."]
     inside = [line for line in lines if "attention" in line or "probe" in line]
@@ -391,7 +391,7 @@ def main(argv=None) -> int:
             print(text)
             return 0
         lines = run_table(args, train_flags)
-    except (ControlsError, table1.TableError) as e:
+    except table1.TableError as e:
         sys.stderr.write(f"controls.py: error: {e}\n")
         return 2
     text = markdown(args, lines)
