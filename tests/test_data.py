@@ -2,8 +2,11 @@
 instruction being necessary), LIBERO HDF5 and LeRobot round trips, no-op filtering, statistics and
 normalisation by hand, the image pipeline, the camera frames against TensorFlow, the banks (split, refresh,
 ranks, resume) and bad input. CPU only, no download; the whole file runs in well under a minute."""
+import importlib.util
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -536,15 +539,6 @@ def test_training_pipeline():
         data.preprocess_images(grey[..., 0], 32, means, stds)
 
 
-def openvla_resize_image(tf, img: np.ndarray, size: int) -> np.ndarray:
-    """OpenVLA experiments/robot/libero/libero_utils.py resize_image, verbatim, in TensorFlow."""
-    img = tf.image.encode_jpeg(img)  # Encode as JPEG, as done in RLDS dataset builder
-    img = tf.io.decode_image(img, expand_animations=False, dtype=tf.uint8)  # Immediately decode back
-    img = tf.image.resize(img, (size, size), method="lanczos3", antialias=True)
-    img = tf.cast(tf.clip_by_value(tf.round(img), 0, 255), tf.uint8)
-    return img.numpy()
-
-
 def camera_test_frames(h: int, w: int) -> list:
     """Non-uniform frames: noise and the toy scene (sample_images); black and white 4-px checks, whose blocks
     wrap the fast IDCT's 16-bit lanes; the LIBERO table's wood texture, where the asset package is installed."""
@@ -563,28 +557,33 @@ def camera_test_frames(h: int, w: int) -> list:
     return frames
 
 
-@pytest.fixture(scope="module")
-def tf():
-    import os
-
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # no start-up chatter
-    return pytest.importorskip("tensorflow", reason="TensorFlow is the reference here (requirements-test.txt)")
+def tensorflow_frames(frames: list, sizes: tuple, tmp_path) -> dict:
+    """tests/tensorflow_reference.py's outputs for `frames` (one shape) at `sizes`, from a process of its own."""
+    if importlib.util.find_spec("tensorflow") is None:
+        pytest.skip("TensorFlow is the reference here (requirements-test.txt)")
+    src, dst = tmp_path / "frames.npz", tmp_path / "tensorflow.npz"
+    np.savez(src, frames=np.stack(frames), sizes=np.array(sizes))
+    script = Path(__file__).with_name("tensorflow_reference.py")
+    done = subprocess.run([sys.executable, str(script), str(src), str(dst)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    with np.load(dst) as out:
+        return dict(out)
 
 
 @pytest.mark.parametrize("h, w, size", [(256, 256, 224), (128, 128, 224), (224, 224, 224), (41, 37, 30)])
-def test_camera_frames_equal_tensorflow(tf, h, w, size):
+def test_camera_frames_equal_tensorflow(h, w, size, tmp_path):
     """OpenVLA's resize_image run by TensorFlow and data.jpeg_lanczos_resize agree bit for bit: the JPEG round
     trip, the float32 Lanczos output, the uint8 frame; and libero_frame is get_libero_image then resize_image.
     Sizes: live frames (256), LIBERO's HDF5 frames (128), a frame already 224, odd sizes (partial blocks)."""
-    for img in camera_test_frames(h, w):
-        decoded = tf.io.decode_image(tf.image.encode_jpeg(img), expand_animations=False, dtype=tf.uint8).numpy()
-        np.testing.assert_array_equal(data.jpeg_round_trip(img), decoded)
-        expected = tf.image.resize(decoded, (size, size), method="lanczos3", antialias=True).numpy()
-        np.testing.assert_array_equal(data.lanczos3_resize(decoded, size), expected)
-        np.testing.assert_array_equal(data.jpeg_lanczos_resize(img, size), openvla_resize_image(tf, img, size))
-    rendered = camera_test_frames(h, w)[1]  # the toy scene as a frame straight from the renderer
-    upright = rendered[::-1, ::-1]  # get_libero_image
-    np.testing.assert_array_equal(data.libero_frame(rendered, size), openvla_resize_image(tf, upright, size))
+    frames = camera_test_frames(h, w)
+    rendered = frames[1]  # the toy scene as a frame straight from the renderer
+    upright = np.ascontiguousarray(rendered[::-1, ::-1])  # get_libero_image
+    tf = tensorflow_frames([*frames, upright], (size,), tmp_path)
+    for i, img in enumerate(frames):
+        np.testing.assert_array_equal(data.jpeg_round_trip(img), tf[f"decoded_{i}"])
+        np.testing.assert_array_equal(data.lanczos3_resize(tf[f"decoded_{i}"], size), tf[f"resized_{i}_{size}"])
+        np.testing.assert_array_equal(data.jpeg_lanczos_resize(img, size), tf[f"frame_{i}_{size}"])
+    np.testing.assert_array_equal(data.libero_frame(rendered, size), tf[f"frame_{len(frames)}_{size}"])
 
 
 def test_camera_frame_pieces():
