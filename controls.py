@@ -50,8 +50,8 @@ ROWS = {  # name: (label, train.py flags beyond --tiny --world)
 }
 # The worlds' training settings, the same for every row: a fresh window (a new fact, a new draw of the context)
 # every K steps. Why these values: docs/table1.md, "When the context matters".
-WORLD_FLAGS = {"hidden-embodiment": ["--K", "1", "--lr", "3e-4", "--max-steps", "1500"],
-               "hidden-goal": ["--K", "1", "--lr", "3e-4", "--max-steps", "1500"]}
+WORLD_FLAGS = {"hidden-embodiment": ["--K", "1", "--lr", "3e-4", "--max-steps", "4000"],
+               "hidden-goal": ["--K", "1", "--lr", "3e-4", "--max-steps", "4000"]}
 TRIALS = 5  # per task and fact: 150 episodes per evaluation in hidden-embodiment, 240 in hidden-goal
 EVALUATIONS = {"mismatched": "a memory drawn under another fact", "shuffled": "the matched memory, actions shuffled",
                "mar-off": "without MAR (--mar off)"}
