@@ -2,7 +2,7 @@
 
     python controls.py --world hidden-embodiment      # 5 rows x seeds 7, 8, 9 into runs/controls/hidden-embodiment
     python controls.py --world hidden-goal
-    python controls.py --world hidden-goal --seeds 7 --rows sft,metavla --max-steps 200   # reduced (train.py flags pass on)
+    python controls.py --world hidden-goal --seeds 7 --rows sft,metavla --max-steps 200   # reduced (train.py flags)
 
 The worlds (toy_controls.py) vary toy_goal so that the frame and the instruction leave one fact open (the arm's
 remounted axes, or each object's destination) and the window's demonstrations close it. Each row is
@@ -76,13 +76,15 @@ def parse_args(argv=None):
     args, train_flags = p.parse_known_args(argv)
     if args.mar_alone:
         if train_flags or args.world:
-            raise table1.TableError(f"--mar-alone takes no --world or train.py flags, got {' '.join(train_flags) or '--world'}")
+            given = " ".join(train_flags) or "--world"
+            raise table1.TableError(f"--mar-alone takes no --world or train.py flags, got {given}")
         args.out = Path(args.out or "runs/controls")
         return args, []
     if not args.world:
         raise table1.TableError("give --world hidden-embodiment or --world hidden-goal (or --mar-alone)")
     if args.trials < 1 or args.facts < 0:
-        raise table1.TableError(f"--trials {args.trials}, --facts {args.facts}: expected 1 or more, and 0 (all) or more")
+        raise table1.TableError(f"--trials {args.trials}, --facts {args.facts}: expected 1 or more, and 0 (all) or "
+                                "more")
     args.out = Path(args.out or f"runs/controls/{args.world}")
     fixed = {"--recipe", "--world", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
              "--mar-reading", "--mar-attentive", "--no-mar-attentive", "--eval-trials"}
@@ -288,7 +290,8 @@ def run_table(args, train_flags) -> list:
             line = done[(name, seed)]
             if add_evaluations(args, line, where):
                 table1.write_results(results_path, done)
-            if args.world == "hidden-goal" and line["recipe"] != "sft" and name != "metavla-np" and "attention" not in line:
+            attentive = line["recipe"] != "sft" and name != "metavla-np"
+            if args.world == "hidden-goal" and attentive and "attention" not in line:
                 line["attention"] = attention_share(line)
                 table1.write_results(results_path, done)
             if args.world == "hidden-embodiment" and name == "metavla-stochastic" and "probe" not in line:
@@ -318,8 +321,8 @@ def markdown(args, lines: list) -> str:
              + "; ".join(f"{k}, {v}" for k, v in EVALUATIONS.items())
              + (f"; held-out, {toy_controls.HELD_OUT} with a memory drawn under it" if "held-out" in columns else "")
              + "."]
-    text += ["", f"Closed-loop success in %, mean over seeds {', '.join(map(str, seeds))} (min-max); {args.trials} trials "
-                 f"per task and fact; {lines[0]['steps']} steps per run; {hours:.1f} h of training."]
+    text += ["", f"Closed-loop success in %, mean over seeds {', '.join(map(str, seeds))} (min-max); "
+                 f"{args.trials} trials per task and fact; {lines[0]['steps']} steps per run; {hours:.1f} h of training."]
     inside = [line for line in lines if "attention" in line or "probe" in line]
     if inside:
         text += ["", "| row | seed | measured |", "| --- | --- | --- |"]

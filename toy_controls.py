@@ -190,7 +190,8 @@ class WorldTargetBank:
 
     def load_state_dict(self, state: dict) -> None:
         if (state.get("seed"), state.get("world")) != (self.seed, self.world):
-            raise data.DataError(f"target bank state for seed, world {state.get('seed'), state.get('world')}, this bank "
+            theirs = (state.get("seed"), state.get("world"))
+            raise data.DataError(f"target bank state for seed, world {theirs}, this bank "
                                  f"has {self.seed, self.world}")
         self.batches = state["batches"]
         self.frames.load_state_dict(state["frames"])
@@ -295,6 +296,7 @@ def world_memory(model, run_dir, world: str, fact_text: str, seed: int) -> None:
         raise ControlError(f"--world {world}: the run in {run_dir} was trained in world {cfg.world!r}")
     suites, aux = train.load_suites(cfg, tiny=not cfg.data)  # the world's suites (train.load_suites)
     _, bank = make_banks(world, cfg, suites, aux, 0, 1)
-    bank.fact, bank.draws = parse_fact(world, fact_text), cfg.max_steps // cfg.K + 1 + seed  # training drew 0 .. max // K
+    # a draw index past training's draws 0 .. max_steps // K
+    bank.fact, bank.draws = parse_fact(world, fact_text), cfg.max_steps // cfg.K + 1 + seed
     plans = train.run_plans(cfg, suites, aux, model) if model.config.mar_sets > 1 else None
     train.refresh_context(model, bank, plans)
