@@ -322,7 +322,8 @@ def markdown(args, lines: list) -> str:
              + (f"; held-out, {toy_controls.HELD_OUT} with a memory drawn under it" if "held-out" in columns else "")
              + "."]
     text += ["", f"Closed-loop success in %, mean over seeds {', '.join(map(str, seeds))} (min-max); "
-                 f"{args.trials} trials per task and fact; {lines[0]['steps']} steps per run; {hours:.1f} h of training."]
+                 f"{args.trials} trials per task and fact; {lines[0]['steps']} steps per run; "
+                 f"{hours:.1f} h of training."]
     inside = [line for line in lines if "attention" in line or "probe" in line]
     if inside:
         text += ["", "| row | seed | measured |", "| --- | --- | --- |"]
