@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import statistics
 import sys
 import time
@@ -35,6 +36,8 @@ import torch
 
 import evaluate
 import loading
+import metavla as mv
+import run_data
 import table1
 import toy_controls
 import train
@@ -49,25 +52,23 @@ ROWS = {  # name: (label, train.py flags beyond --tiny --world)
 }
 # The worlds' training settings, the same for every row: a fresh window (a new fact, a new draw of the context)
 # every K steps. Why these values: docs/table1.md, "When the context matters".
-WORLD_FLAGS = {"hidden-embodiment": ["--K", "1", "--lr", "3e-4", "--max-steps", "1500"],
-               "hidden-goal": ["--K", "1", "--lr", "3e-4", "--max-steps", "1500"]}
+WORLD_FLAGS = {"hidden-embodiment": ["--K", "1", "--lr", "3e-4", "--max-steps", "4000"],
+               "hidden-goal": ["--K", "1", "--lr", "3e-4", "--max-steps", "4000"]}
 TRIALS = 5  # per task and fact: 150 episodes per evaluation in hidden-embodiment, 240 in hidden-goal
 EVALUATIONS = {"mismatched": "a memory drawn under another fact", "shuffled": "the matched memory, actions shuffled",
                "mar-off": "without MAR (--mar off)"}
 ATTENTION_FACTS = 4  # hidden-goal: memories (facts) the attention share is averaged over
 PROBE_DRAWS = 8  # hidden-embodiment, stochastic row: memories per transform for the probe
-SEEDS = "7,8,9"
-
-
-class ControlsError(ValueError):
-    """A bad flag; printed as one line."""
+SEEDS = table1.SEEDS
 
 
 def parse_args(argv=None):
     p = evaluate.OneLineParser(prog="controls.py", description=__doc__.split("\n")[0],
                                formatter_class=argparse.RawDescriptionHelpFormatter,
                                epilog="Any other flag is train.py's, given to every run (e.g. --max-steps 200).")
-    p.add_argument("--world", required=True, choices=tuple(WORLD_FLAGS), help="which world's table")
+    p.add_argument("--world", choices=tuple(WORLD_FLAGS), help="which world's table")
+    p.add_argument("--mar-alone", action="store_true", help="instead: MAR alone on synthetic sets with a hidden sign, "
+                   "over sets per step, K and lr (MAR_ALONE_GRID; about 25 min on 2 cores)")
     p.add_argument("--seeds", default=SEEDS, help=f"comma-separated training seeds (default {SEEDS})")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows (default all: {', '.join(ROWS)})")
     p.add_argument("--out", help="the table's directory (default runs/controls/WORLD)")
@@ -75,30 +76,22 @@ def parse_args(argv=None):
     p.add_argument("--facts", type=int, default=0, help="evaluate under the first N evaluation facts only (a reduced "
                    "table; default 0: all)")
     args, train_flags = p.parse_known_args(argv)
-    try:
-        args.seeds = [int(s) for s in args.seeds.split(",")]
-    except ValueError:
-        raise ControlsError(f"--seeds {args.seeds}: expected comma-separated integers, e.g. 7,8,9") from None
-    args.rows = args.rows.split(",")
-    unknown = [r for r in args.rows if r not in ROWS]
-    if unknown:
-        raise ControlsError(f"--rows: unknown row {unknown[0]!r}, expected some of {', '.join(ROWS)}")
+    if args.mar_alone:
+        if train_flags or args.world:
+            given = " ".join(train_flags) or "--world"
+            raise table1.TableError(f"--mar-alone takes no --world or train.py flags, got {given}")
+        args.out = Path(args.out or "runs/controls")
+        return args, []
+    if not args.world:
+        raise table1.TableError("give --world hidden-embodiment or --world hidden-goal (or --mar-alone)")
     if args.trials < 1 or args.facts < 0:
-        raise ControlsError(f"--trials {args.trials}, --facts {args.facts}: expected 1 or more, and 0 (all) or more")
+        raise table1.TableError(f"--trials {args.trials}, --facts {args.facts}: expected 1 or more, and 0 (all) or "
+                                "more")
     args.out = Path(args.out or f"runs/controls/{args.world}")
     fixed = {"--recipe", "--world", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
              "--mar-reading", "--mar-attentive", "--no-mar-attentive", "--eval-trials"}
-    clash = [f for f in train_flags if f.split("=")[0] in fixed]
-    if clash:
-        raise ControlsError(f"{clash[0]}: the table sets it for each run; give the other train.py flags only")
-    for name in args.rows:  # train.py's own checks of every run's flags, before the first run starts
-        try:
-            train.parse_args(run_argv(args, name, args.seeds[0], args.out / "check", train_flags))
-        except SystemExit:
-            raise ControlsError(f"train.py refuses the flags {' '.join(train_flags)} (see python train.py "
-                                "--help)") from None
-        except train.TrainError as e:
-            raise ControlsError(f"row {name}: {e}") from None
+    table1.check_table_flags(args, ROWS, train_flags, fixed,
+                             lambda name, seed, out: run_argv(args, name, seed, out, train_flags))
     return args, train_flags
 
 
@@ -154,11 +147,11 @@ def add_evaluations(args, line: dict, where: Path) -> bool:
 def world_parts(line: dict):
     """A finished run's config, world suites, banks, model and plans, rebuilt from its directory."""
     run = Path(line["checkpoint"]).parent
-    cfg = train.TrainConfig(**loading.read_json(run / "train_config.json"))
-    suites, aux = train.load_suites(cfg, tiny=True)
-    targets, bank = toy_controls.make_banks(cfg.world, cfg, suites, aux, 0, 1)
-    model = train.mv.MetaVLA.from_pretrained(line["checkpoint"]).eval()
-    plans = train.run_plans(cfg, suites, aux, model)
+    cfg = run_data.TrainConfig(**loading.read_json(run / "train_config.json"))
+    suites, aux = run_data.load_suites(cfg, tiny=True)
+    targets, bank = run_data.make_banks(cfg, suites, aux, 0, 1)
+    model = mv.MetaVLA.from_pretrained(line["checkpoint"]).eval()
+    plans = run_data.run_plans(cfg, suites, aux, model)
     return cfg, targets, bank, model, plans
 
 
@@ -166,7 +159,7 @@ def draw_memory(model, bank, plans, world: str, fact: str, draw: int):
     """Install a memory under `fact` (draw index `draw`) -> the drawn pairs (data.Batch, in the memory's order)."""
     bank.fact, bank.draws = toy_controls.parse_fact(world, fact), draw
     before = bank.state_dict()
-    train.refresh_context(model, bank, plans if model.config.mar_sets > 1 else None)
+    run_data.refresh_context(model, bank, plans if model.config.mar_sets > 1 else None)
     bank.load_state_dict(before)
     return bank.draw()
 
@@ -213,6 +206,66 @@ def latent_probe(line: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------------
+# MAR alone, as MetaVLA fuses it: why one shared fact per step is hard to learn to read
+#
+# Synthetic sets of 64 context pairs and 32 targets, y = c tanh(M x) with x (16-D) ~ N(0, I) and a hidden sign c
+# per set; the head is p = base(x_T) + W_m m with W_m zero-initialised, the shape of [h ; m] into the LM head.
+# A VLA batch is one target set with one memory, so each step sees one c (sets 1), kept for K steps (a window);
+# the ANP's own training (the GP demo) takes many sets per step.
+
+MAR_ALONE_GRID = [(sets, K, lr, seed) for sets, K, seeds in ((8, 1, (0,)), (1, 1, (0, 1, 2)), (1, 10, (0, 1, 2)),
+                                                             (1, 200, (0,)))
+                  for lr in (1e-4, 3e-4, 1e-3) for seed in seeds]
+
+
+def hidden_sign_sets(n, M, generator, Nc=64, Nt=32, c=None):
+    """n sets: x (n, Nc + Nt, x_dim), y (n, Nc + Nt, 2) = c tanh(M x), c (n,) the hidden signs (random if None)."""
+    x = torch.randn(n, Nc + Nt, M.shape[1], generator=generator)
+    c = torch.randint(2, (n,), generator=generator) * 2 - 1.0 if c is None else c
+    return x, torch.tanh(x @ M.T) * c[:, None, None], c
+
+
+def mar_alone(sets: int, K: int, lr: float, steps: int = 3000, seed: int = 0, x_dim: int = 16, hidden: int = 64,
+              Nc: int = 64, Nt: int = 32) -> dict:
+    """Fit MAR + base + W_m for `steps` Adam steps, `sets` sets per step, the signs redrawn every K steps; -> the
+    normalised MSE (MSE / var y: 1 = the sign not read) with the matched context, the context's actions shuffled
+    across its pairs, and the context of the other sign."""
+    import anp
+
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    M = torch.randn(2, x_dim, generator=g) * 2 / x_dim ** 0.5  # tanh(M x) spread over (-1, 1)
+    mar, base = anp.MAR(x_dim, y_dim=2, hidden=hidden, n_heads=4), anp.MLP(x_dim, hidden, 2, 3)
+    W_m = torch.nn.Linear(mar.out_dim, 2, bias=False)
+    torch.nn.init.zeros_(W_m.weight)
+    opt = torch.optim.Adam([*mar.parameters(), *base.parameters(), *W_m.parameters()], lr=lr)
+
+    def predict(x, y_C):
+        return torch.stack([base(x[s, Nc:]) + W_m(mar(x[s, Nc:], mar.encode_context(x[s, :Nc], y_C[s], None))[0])
+                            for s in range(len(x))])
+
+    c = None
+    for step in range(steps):
+        if step % K == 0:
+            c = torch.randint(2, (sets,), generator=g) * 2 - 1.0
+        x, y, _ = hidden_sign_sets(sets, M, g, Nc, Nt, c=c)
+        loss = (predict(x, y[:, :Nc]) - y[:, Nc:]).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        x, y, c = hidden_sign_sets(64, M, g, Nc, Nt)
+        var = y[:, Nc:].var()
+        other = -y[:, :Nc]  # the same frames under the other sign
+
+        def nmse(y_C):
+            return round(float((predict(x, y_C) - y[:, Nc:]).pow(2).mean() / var), 3)
+
+        return {"sets": sets, "K": K, "lr": lr, "steps": steps, "matched": nmse(y[:, :Nc]),
+                "shuffled": nmse(y[:, :Nc][:, torch.randperm(Nc, generator=g)]), "mismatched": nmse(other)}
+
+
+# ----------------------------------------------------------------------------------------------------
 # The table
 
 
@@ -239,8 +292,8 @@ def run_table(args, train_flags) -> list:
             line = done[(name, seed)]
             if add_evaluations(args, line, where):
                 table1.write_results(results_path, done)
-            if (args.world == "hidden-goal" and line["recipe"] != "sft" and name != "metavla-np"
-                    and "attention" not in line):
+            attentive = line["recipe"] != "sft" and name != "metavla-np"
+            if args.world == "hidden-goal" and attentive and "attention" not in line:
                 line["attention"] = attention_share(line)
                 table1.write_results(results_path, done)
             if args.world == "hidden-embodiment" and name == "metavla-stochastic" and "probe" not in line:
@@ -266,8 +319,13 @@ def markdown(args, lines: list) -> str:
         text.append(f"| {ROWS[name][0]} | " + " | ".join(cells) + " |")
     seeds = sorted({line["seed"] for line in lines})
     hours = sum(line["wall_seconds"] for line in lines) / 3600
-    text += ["", f"Closed-loop success in %, mean over seeds {', '.join(map(str, seeds))} (min-max); {args.trials} "
-                 f"trials per task and fact; {lines[0]['steps']} steps per run; {hours:.1f} h of training."]
+    text += ["", "Columns: matched, a memory drawn under the environment's fact; "
+             + "; ".join(f"{k}, {v}" for k, v in EVALUATIONS.items())
+             + (f"; held-out, {toy_controls.HELD_OUT} with a memory drawn under it" if "held-out" in columns else "")
+             + "."]
+    text += ["", f"Closed-loop success in %, mean over seeds {', '.join(map(str, seeds))} (min-max); "
+                 f"{args.trials} trials per task and fact; {lines[0]['steps']} steps per run; "
+                 f"{hours:.1f} h of training."]
     inside = [line for line in lines if "attention" in line or "probe" in line]
     if inside:
         text += ["", "| row | seed | measured |", "| --- | --- | --- |"]
@@ -307,11 +365,39 @@ def chart(args, lines: list, png: Path) -> None:
     plt.close(fig)
 
 
+def run_mar_alone(args) -> str:
+    """MAR_ALONE_GRID, resumable: OUT/mar_alone.jsonl keeps each finished setting. -> a markdown table."""
+    path = args.out / "mar_alone.jsonl"
+    args.out.mkdir(parents=True, exist_ok=True)
+    done = {(r["sets"], r["K"], r["lr"], r["seed"]): r for r in (loading.read_jsonl(path) if path.exists() else [])}
+    for key in MAR_ALONE_GRID:
+        if key not in done:
+            print(f"controls: MAR alone, {key[0]} set(s) per step, K {key[1]}, lr {key[2]}, seed {key[3]}",
+                  file=sys.stderr)
+            sets, K, lr, seed = key
+            done[key] = {**mar_alone(sets, K, lr, seed=seed), "seed": seed}
+            with open(path, "a") as f:
+                f.write(json.dumps(done[key]) + "\n")
+    text = ["| sets per step | K | lr | matched | shuffled | mismatched |", "|" + " --- |" * 6]
+    for setting in dict.fromkeys(k[:3] for k in MAR_ALONE_GRID):
+        runs = [done[k] for k in MAR_ALONE_GRID if k[:3] == setting]
+        text.append(f"| {setting[0]} | {setting[1]} | {setting[2]:g} | "
+                    + " | ".join(" / ".join(f"{r[m]:.3f}" for r in runs) for m in ("matched", "shuffled", "mismatched"))
+                    + " |")
+    return "\n".join(text + ["", f"MSE / var(y) after {runs[0]['steps']} Adam steps, one figure per seed (1: the sign "
+                                  "not read; 4: the other sign read)."]) + "\n"
+
+
 def main(argv=None) -> int:
     try:
         args, train_flags = parse_args(argv)
+        if args.mar_alone:
+            text = run_mar_alone(args)
+            (args.out / "mar_alone.md").write_text(text)
+            print(text)
+            return 0
         lines = run_table(args, train_flags)
-    except (ControlsError, table1.TableError) as e:
+    except table1.TableError as e:
         sys.stderr.write(f"controls.py: error: {e}\n")
         return 2
     text = markdown(args, lines)
