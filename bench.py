@@ -620,7 +620,7 @@ def worker_scaling(sizes: Sizes, hw: dict) -> list:
     policy = tiny_policy(stats_key=TOY_SUITE)
     sides = {"1": (1, None), "1 pinned": (1, ONE_THREAD), "2": (2, None)}  # evaluate.py gives 2 workers 1 thread each
     if sizes.quick:
-        del sides["1"]  # ~10 s of process start per run: --quick keeps the two that test the most code
+        del sides["1"]  # each side pays a process start: --quick keeps the two that test the most code
     walls = {k: [] for k in sides}
     with tempfile.TemporaryDirectory(prefix="bench-eval-") as d:
         policy.save_pretrained(Path(d) / "tiny")
