@@ -68,7 +68,7 @@ def parse_args(argv=None):
                                epilog="Any other flag is train.py's, given to every run (e.g. --max-steps 200).")
     p.add_argument("--world", choices=tuple(WORLD_FLAGS), help="which world's table")
     p.add_argument("--mar-alone", action="store_true", help="instead: MAR alone on synthetic sets with a hidden sign, "
-                   "over sets per step, K and lr (MAR_ALONE_GRID; its cost: docs/table1.md)")
+                   "over sets per step, K and lr (MAR_ALONE_GRID; docs/table1.md gives its cost)")
     p.add_argument("--seeds", default=SEEDS, help=f"comma-separated training seeds (default {SEEDS})")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows (default all: {', '.join(ROWS)})")
     p.add_argument("--out", help="the table's directory (default runs/controls/WORLD)")
