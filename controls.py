@@ -199,10 +199,15 @@ def latent_probe(line: dict) -> dict:
     right = [int(torch.cdist(m[half:], centres).argmin(1).eq(i).sum()) for i, m in enumerate(mus.values())]
     spread = float(torch.cat([m - m.mean(0) for m in mus.values()]).norm(dim=1).mean())
     between = float(torch.pdist(centres).mean())
+    names = list(mus)
+    pairs = {f"{names[i]}|{names[j]}": round(float(centres[i].dist(centres[j])), 5)
+             for i in range(len(names)) for j in range(i + 1, len(names))}
     metrics = loading.read_jsonl(Path(line["checkpoint"]).parent / "metrics.jsonl")
     kl = [r["kl"] for r in metrics[-10:] if "kl" in r]
-    return {"probe_accuracy": sum(right) / (len(mus) * (PROBE_DRAWS - half)), "centre_distance": round(between, 5),
-            "within_spread": round(spread, 5), "kl_last": float(np.mean(kl)) if kl else None}
+    return {"probe_accuracy": sum(right) / (len(mus) * (PROBE_DRAWS - half)),
+            "per_transform": {c: r / (PROBE_DRAWS - half) for c, r in zip(names, right)},
+            "centre_distance": round(between, 5), "centre_distances": pairs, "within_spread": round(spread, 5),
+            "kl_last": float(np.mean(kl)) if kl else None}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -275,7 +280,7 @@ def run_table(args, train_flags) -> list:
     done = table1.read_results(results_path)
     out.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:
-        tower = None
+        tower = table1.seed_tower(out, seed)  # None: the seed's first row trains stage 0
         for name in args.rows:
             where = out / f"seed{seed}" / name
             trained_tower = where / train.VISION_TOWER
@@ -331,8 +336,9 @@ def markdown(args, lines: list) -> str:
         text += ["", "| row | seed | measured |", "| --- | --- | --- |"]
         for line in inside:
             what = line.get("attention") or line.get("probe")
-            text.append(f"| {ROWS[line['row']][0]} | {line['seed']} | "
-                        + ", ".join(f"{k} {v}" for k, v in what.items()) + " |")
+            text.append(f"| {ROWS[line['row']][0]} | {line['seed']} | " + ", ".join(
+                f"{k} ({', '.join(f'{a} {b}' for a, b in v.items())})" if isinstance(v, dict) else f"{k} {v}"
+                for k, v in what.items()) + " |")
     return "\n".join(text) + "\n"
 
 

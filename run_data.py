@@ -36,6 +36,9 @@ class TrainError(ValueError):
     """A bad flag combination or missing input; train.py prints it as one line and exits non-zero."""
 
 
+TOKENIZER_TEXTS = ("all", "targets")  # TrainConfig.tokenizer_text
+
+
 @dataclass
 class TrainConfig:
     """Every field is a command-line flag (`--max-steps`, `--b-C`, ...). Defaults are the paper's run."""
@@ -75,6 +78,10 @@ class TrainConfig:
     # a toy world where only the context tells the right action (toy_controls.WORLDS): hidden-embodiment,
     # hidden-goal; its targets are the varied toy_goal alone. "toy": the toy suites as they are
     world: str = "toy"
+    # toy world only: the tiny tokenizer is trained on the instructions of every dataset the run reads ("all", the
+    # auxiliary tasks' included) or of its target suites alone ("targets": with --aux, the tokenizer of the same
+    # run without it)
+    tokenizer_text: str = "all"
     seed: int = 7
     save_every: int = 0  # 0 = save only at the end
     log_every: int = 10
@@ -132,6 +139,9 @@ class TrainConfig:
         if self.aux not in toy_world.AUX_SETTINGS:
             raise ValueError(f"--aux must be one of {', '.join(toy_world.AUX_SETTINGS)}, got {self.aux!r}")
         toy_controls.check_world(self.world)
+        if self.tokenizer_text not in TOKENIZER_TEXTS:
+            raise ValueError(f"--tokenizer-text must be one of {', '.join(TOKENIZER_TEXTS)}, got "
+                             f"{self.tokenizer_text!r}")
         if self.world != "toy" and (self.each or self.aux != "none" or self.aux_data):
             raise ValueError(f"--world {self.world} varies the toy world's {toy_controls.SUITE} alone: it takes no "
                              "--each, --aux or --aux-data")

@@ -1,6 +1,6 @@
 """The paper's table 1 at toy scale: SFT and MetaVLA, with and without the auxiliary tasks, over seeds.
 
-    python table1.py                          # 6 rows x seeds 7, 8, 9, the tiny run's settings
+    python table1.py                          # 7 rows x seeds 7, 8, 9, the tiny run's settings
     python table1.py --seeds 7 --rows sft,metavla --max-steps 300    # a reduced table (train.py flags pass on)
 
 The paper's table 1 (sec. 4, LIBERO, four suites' average): SFT-4LIBERO 76.2; SFT co-trained on the
@@ -8,9 +8,11 @@ auxiliary tasks 8.6; MetaVLA 77.8; MetaVLA with the auxiliary tasks in its conte
 `train.py --tiny` with one recipe and one auxiliary setting, everything else the tiny run's; two rows the paper
 does not have: the stochastic path, and MAR read at each decoded position. The auxiliary rows take the toy tasks
 that stand in for the paper's six GR00T tasks (`--aux 5single+1bimanual`: five tasks seen by another camera,
-one of another embodiment; toy_world.py).
+one of another embodiment; toy_world.py). One more row separates the two things the auxiliary tasks change in
+MetaVLA: its context bank and its tiny tokenizer, which learns their instructions too (`--tokenizer-text`).
 
-- Rows of one seed share stage 0: the first row trains the vision tower, the others read it (`--vision-from`).
+- Rows of one seed share stage 0: the first row trains the vision tower, the others read it (`--vision-from`),
+  rows added to the table later too.
 - The MetaVLA rows are evaluated three times more, with MAR's context taken apart or drawn anew (evaluate.py
   `--mar off`, `--context shuffled`, `--context redraw`): if MetaVLA's success comes from its context, the first
   two should fall, and the third tells how much one draw of context pairs matters.
@@ -46,6 +48,10 @@ ROWS = {  # name: (the paper's row and its LIBERO average, train.py flags beyond
     "sft+aux": ("SFT co-trained on the auxiliary tasks (8.6)", ["--recipe", "sft", "--aux", AUX]),
     "metavla": ("MetaVLA (77.8)", ["--recipe", "metavla"]),
     "metavla+aux": ("MetaVLA, auxiliary tasks in the context bank (79.3)", ["--recipe", "metavla", "--aux", AUX]),
+    # the auxiliary row's tokenizer is trained on the auxiliary instructions too: this row reads text as the
+    # MetaVLA row does, and keeps the auxiliary tasks in its context bank (docs/table1.md, "The auxiliary rows")
+    "metavla+aux-tokenizer": ("MetaVLA, auxiliary tasks in the context bank, the tokenizer without them (not in "
+                              "table 1)", ["--recipe", "metavla", "--aux", AUX, "--tokenizer-text", "targets"]),
     "metavla-stochastic": ("MetaVLA-stochastic (not in table 1)", ["--recipe", "metavla-stochastic"]),
     "metavla-per-position": ("MetaVLA, MAR read at each decoded position (not in table 1)",
                              ["--recipe", "metavla", "--mar-reading", "per-position"]),
@@ -111,6 +117,13 @@ def check_table_flags(args, rows: dict, train_flags: list, fixed: set, argv_of) 
 
 def run_dir(out: Path, name: str, seed: int) -> Path:
     return out / f"seed{seed}" / name
+
+
+def seed_tower(out: Path, seed: int) -> Path | None:
+    """The stage-0 tower one of the seed's rows in `out` has trained, if one has (one row per seed trains it):
+    a row added to the table later reads it too, as the seed's other rows did."""
+    towers = sorted((out / f"seed{seed}").glob(f"*/{train.VISION_TOWER}"))
+    return towers[0] if towers else None
 
 
 def run_argv(args, name: str, seed: int, out: Path, train_flags, vision_from: Path | None = None) -> list:
@@ -197,12 +210,11 @@ def run_table(args, train_flags) -> list:
     out.mkdir(parents=True, exist_ok=True)
     total = len(args.rows) * len(args.seeds)
     for seed in args.seeds:
-        tower = None  # the first row of the seed trains stage 0; the others read its tower
+        tower = seed_tower(out, seed)  # None: the seed's first row trains stage 0, the others read its tower
         for name in args.rows:
             where = run_dir(out, name, seed)
             trained_tower = where / train.VISION_TOWER
             if (name, seed) in done:
-                tower = tower or (trained_tower if trained_tower.exists() else None)
                 line = done[(name, seed)]
                 if add_ablations(line, where):  # an evaluation that was cut off, or one added since
                     write_results(results_path, done)

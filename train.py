@@ -158,6 +158,8 @@ def flag_help() -> dict:
         "filter_noops": "drop OpenVLA's no-op actions while reading the target suites",
         "world": f"{' | '.join(toy_controls.WORLDS)}: a toy world where only the context tells the right action "
                  "(toy_controls.py); its targets are the varied toy_goal",
+        "tokenizer_text": "toy world only: the tiny tokenizer learns its pieces from the instructions of all the run's "
+                          "datasets (all, the auxiliary tasks' included) or of the target suites alone (targets)",
         "seed": "seed of the weights, the banks, the splits and the augmentation",
         "save_every": "save a resumable checkpoint every N steps (0 = only at the end)",
         "log_every": "steps per metrics.jsonl row and progress-bar update",
@@ -835,9 +837,12 @@ def model_for_run(run: RunInput, suites: dict, aux: dict) -> mv.MetaVLA:
     """The run's model (build_model) with its datasets' statistics; a tiny model reads text with the run's own
     tokenizer, or a resumed run's. The toy-only stages are checked here, before any trains."""
     cfg, tokenizer = run.cfg, None
+    if cfg.tokenizer_text != "all" and not (run.tiny and not cfg.init):
+        raise TrainError(f"--tokenizer-text {cfg.tokenizer_text}: only a --tiny run without --init trains a tokenizer")
     if run.tiny and not cfg.init:  # a resumed run reads the text as its checkpoint does
         stored = Path(run.args.resume or "") / "checkpoint" / "tokenizer.model"
-        tokenizer = mv.SentencePieceTokenizer(stored) if run.resume else toy_curriculum.text_tokenizer(suites, aux)
+        text_aux = aux if cfg.tokenizer_text == "all" else {}
+        tokenizer = mv.SentencePieceTokenizer(stored) if run.resume else toy_curriculum.text_tokenizer(suites, text_aux)
     model = build_model(cfg, run.tiny, run.overrides, run.device, tokenizer)  # same seed: every rank's weights alike
     model.dataset_statistics = statistics(suites, aux)
     if not run.resume:  # the toy-only stages, each refused by its flag in the order they run

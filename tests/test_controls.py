@@ -179,6 +179,10 @@ def test_a_reduced_table_of_each_world_runs_end_to_end(world, toy, tmp_path, cap
         assert 0 <= meta["attention"]["same_task"] <= 1 and meta["attention"]["even"] == pytest.approx(1 / 16)
     else:
         assert 0 <= meta["probe"]["probe_accuracy"] <= 1 and meta["probe"]["kl_last"] >= 0
+        per = meta["probe"]["per_transform"]
+        assert list(per) == list(toy_controls.TRAIN_TRANSFORMS)
+        assert sum(per.values()) / len(per) == pytest.approx(meta["probe"]["probe_accuracy"])
+        assert len(meta["probe"]["centre_distances"]) == 3
     table = (out / "controls.md").read_text()
     assert "| SFT |" in table and "| MetaVLA-stochastic |" in table and (out / "controls.png").stat().st_size > 0
     capsys.readouterr()

@@ -70,6 +70,11 @@ def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, cap
     assert table1.main(argv) == 0
     last = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     assert [p["step"] for p in last[0]["curve"]] == [1, 2] and last[0]["curve_run_same_weights"] is True
+    # a row added to the table later reads the stage-0 tower the seed's first row trained
+    assert table1.main([*argv[:2], "--rows", "metavla-stochastic", *argv[4:]]) == 0
+    added = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()][-1]
+    tower = str(out / "seed7" / "sft" / train.VISION_TOWER)
+    assert (added["row"], added["vision_from"]) == ("metavla-stochastic", tower)
 
 
 def test_an_interrupted_run_resumes_and_one_killed_before_its_first_save_starts_over(tmp_path, monkeypatch):

@@ -370,6 +370,7 @@ def test_a_nan_loss_on_one_rank_ends_every_rank_at_that_step(toy, tmp_path):
     (["--each", "toy_kitchen"], "--each toy_kitchen: not a suite"),
     (["--aux", "3single", "--aux-data", "/tmp"], "--aux 3single and --aux-data /tmp: give one"),
     (["--cooldown", "1.5"], "--cooldown must be a share of the steps in [0, 1], got 1.5"),
+    (["--tokenizer-text", "aux"], "--tokenizer-text must be one of all, targets, got 'aux'"),
 ])
 def test_bad_input_fails_in_one_line(toy, tmp_path, flags, message):
     flags = flags if "--data" in flags else ["--data", str(toy), *flags]
@@ -589,6 +590,20 @@ def test_the_tiny_run_reads_text_in_word_pieces(toy, tmp_path):
     assert train.main(["--resume", str(tmp_path), "--max-steps", "2"]) == 0
     again = mv.MetaVLA.from_pretrained(ckpt)
     assert again.tokenizer.model_proto == model.tokenizer.model_proto
+
+
+def test_tokenizer_text_targets_is_the_tokenizer_of_the_run_without_aux_tasks(toy, tmp_path):
+    """--tokenizer-text targets: a run with auxiliary tasks reads text with the pieces the same run without them
+    learns; by default its tokenizer learns the auxiliary instructions too. A run that trains no tokenizer refuses
+    the flag."""
+    ckpt = run(toy, tmp_path / "a", "--aux", "5single+1bimanual", "--tokenizer-text", "targets", "--max-steps", "1")
+    suites, aux = train.load_suites(train.TrainConfig(data=str(toy), aux="5single+1bimanual"), tiny=True)
+    proto = mv.MetaVLA.from_pretrained(ckpt).tokenizer.model_proto
+    assert proto == toy_curriculum.text_tokenizer(suites, {}).model_proto
+    assert proto != toy_curriculum.text_tokenizer(suites, aux).model_proto
+    with pytest.raises(train.TrainError, match="--tokenizer-text targets: only a --tiny run without --init"):
+        train.train([*FAST, "--data", str(toy), "--out", str(tmp_path / "b"), "--init", str(ckpt),
+                     "--tokenizer-text", "targets"])
 
 
 def test_a_frozen_tower_stays_as_stage_0_left_it(toy, tmp_path):
