@@ -353,7 +353,7 @@ def chart(lines: list, png: Path) -> None:
     left.set_ylabel("success rate (%)")
     left.set_ylim(0, 105)
     left.grid(axis="y", alpha=0.3)
-    left.legend(fontsize=8, ncol=3, loc="upper center", bbox_to_anchor=(0.5, -0.09))
+    left.legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.09))
     left.set_title("Each row over seeds: bars the mean, dots the seeds")
     variants = ["trained", *ABLATIONS]
     meta = [n for n in rows if n != "sft" and not n.startswith("sft")]
@@ -366,7 +366,7 @@ def chart(lines: list, png: Path) -> None:
                 "success_rate", float("nan"))) for r in runs]
             right.bar(x, sum(vals) / len(vals), width * 0.95, color=f"C{5 + j}", label=variant if x == xs[0] else None)
             right.scatter([x] * len(vals), vals, s=10, color="black", zorder=3)
-    right.set_xticks(range(len(meta)), meta, fontsize=8)  # the rows' names (--rows)
+    right.set_xticks(range(len(meta)), meta, fontsize=8, rotation=20, ha="right")  # the rows' names (--rows)
     right.set_ylim(0, 70)
     right.grid(axis="y", alpha=0.3)
     right.legend(fontsize=8, title="evaluated", ncol=2, loc="upper right")
