@@ -48,8 +48,8 @@ ROWS = {  # name: (the paper's row and its LIBERO average, train.py flags beyond
     "sft+aux": ("SFT co-trained on the auxiliary tasks (8.6)", ["--recipe", "sft", "--aux", AUX]),
     "metavla": ("MetaVLA (77.8)", ["--recipe", "metavla"]),
     "metavla+aux": ("MetaVLA, auxiliary tasks in the context bank (79.3)", ["--recipe", "metavla", "--aux", AUX]),
-    # the auxiliary row's tokenizer is trained on the auxiliary instructions too: this row reads text as the
-    # MetaVLA row does, and keeps the auxiliary tasks in its context bank (docs/table1.md, "The auxiliary rows")
+    # the auxiliary row's tokenizer is trained on the auxiliary instructions too: this row reads text as the MetaVLA
+    # row does and keeps the auxiliary tasks in its context bank (docs/table1.md, "The auxiliary rows' 8 points")
     "metavla+aux-tokenizer": ("MetaVLA, auxiliary tasks in the context bank, the tokenizer without them (not in "
                               "table 1)", ["--recipe", "metavla", "--aux", AUX, "--tokenizer-text", "targets"]),
     "metavla-stochastic": ("MetaVLA-stochastic (not in table 1)", ["--recipe", "metavla-stochastic"]),
