@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import statistics
 import sys
@@ -198,16 +199,15 @@ def latent_probe(line: dict) -> dict:
     centres = torch.stack([m[:half].mean(0) for m in mus.values()])  # (3, dz)
     right = [int(torch.cdist(m[half:], centres).argmin(1).eq(i).sum()) for i, m in enumerate(mus.values())]
     spread = float(torch.cat([m - m.mean(0) for m in mus.values()]).norm(dim=1).mean())
-    between = float(torch.pdist(centres).mean())
+    between = torch.pdist(centres)  # (3,) the centres' distances, pairs in itertools.combinations' order
     names = list(mus)
-    pairs = {f"{names[i]}|{names[j]}": round(float(centres[i].dist(centres[j])), 5)
-             for i in range(len(names)) for j in range(i + 1, len(names))}
+    pairs = {f"{a}|{b}": round(float(d), 5) for (a, b), d in zip(itertools.combinations(names, 2), between)}
     metrics = loading.read_jsonl(Path(line["checkpoint"]).parent / "metrics.jsonl")
     kl = [r["kl"] for r in metrics[-10:] if "kl" in r]
     return {"probe_accuracy": sum(right) / (len(mus) * (PROBE_DRAWS - half)),
             "per_transform": {c: r / (PROBE_DRAWS - half) for c, r in zip(names, right)},
-            "centre_distance": round(between, 5), "centre_distances": pairs, "within_spread": round(spread, 5),
-            "kl_last": float(np.mean(kl)) if kl else None}
+            "centre_distance": round(float(between.mean()), 5), "centre_distances": pairs,
+            "within_spread": round(spread, 5), "kl_last": float(np.mean(kl)) if kl else None}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -315,6 +315,11 @@ def cell(values: list) -> str:
     return "" if not v else f"{statistics.mean(v):.1f}" + (f" ({min(v):.0f}-{max(v):.0f})" if len(v) > 1 else "")
 
 
+def measured(what: dict) -> str:
+    """An attention or probe record as one cell: "key value, key (key value, ...)", a nested dict in brackets."""
+    return ", ".join(f"{k} ({measured(v)})" if isinstance(v, dict) else f"{k} {v}" for k, v in what.items())
+
+
 def markdown(args, lines: list) -> str:
     columns = [c for c in COLUMNS if any(c in line["evaluations"] for line in lines)]
     text = ["| row | " + " | ".join(columns) + " |", "|" + " --- |" * (len(columns) + 1)]
@@ -336,9 +341,7 @@ def markdown(args, lines: list) -> str:
         text += ["", "| row | seed | measured |", "| --- | --- | --- |"]
         for line in inside:
             what = line.get("attention") or line.get("probe")
-            text.append(f"| {ROWS[line['row']][0]} | {line['seed']} | " + ", ".join(
-                f"{k} ({', '.join(f'{a} {b}' for a, b in v.items())})" if isinstance(v, dict) else f"{k} {v}"
-                for k, v in what.items()) + " |")
+            text.append(f"| {ROWS[line['row']][0]} | {line['seed']} | {measured(what)} |")
     return "\n".join(text) + "\n"
 
 

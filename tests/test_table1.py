@@ -71,7 +71,9 @@ def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, cap
     last = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     assert [p["step"] for p in last[0]["curve"]] == [1, 2] and last[0]["curve_run_same_weights"] is True
     # a row added to the table later reads the stage-0 tower the seed's first row trained
-    assert table1.main([*argv[:2], "--rows", "metavla-stochastic", *argv[4:]]) == 0
+    later = list(argv)
+    later[later.index("--rows") + 1] = "metavla-stochastic"
+    assert table1.main(later) == 0
     added = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()][-1]
     tower = str(out / "seed7" / "sft" / train.VISION_TOWER)
     assert (added["row"], added["vision_from"]) == ("metavla-stochastic", tower)
