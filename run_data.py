@@ -160,6 +160,20 @@ class TrainConfig:
         return self.target_sampling or ("tasks" if has_aux and not self.uses_mar else "frames")
 
 
+def stored_config(stored: dict, where) -> TrainConfig:
+    """A run's TrainConfig as it was saved (train_config.json, or train_state.pt's copy), `where` named in the
+    error. A key this version does not know (a run made by another version of the code) is refused in one line
+    rather than as a TypeError; a key it lacks takes its default, the behaviour before that flag existed."""
+    unknown = sorted(set(stored) - {f.name for f in dataclasses.fields(TrainConfig)})
+    if unknown:
+        raise TrainError(f"{where}: {', '.join(unknown)}: not a setting of this version's train.py (a run made by "
+                         "another version of the code?); expected only run_data.TrainConfig's fields")
+    try:
+        return TrainConfig(**stored)
+    except ValueError as e:  # a value __post_init__ refuses
+        raise TrainError(f"{where}: {e}") from None
+
+
 # ----------------------------------------------------------------------------------------------------
 # Suites and banks (paper sec. 3.2.2)
 
@@ -318,7 +332,7 @@ def fresh_context(model: mv.MetaVLA, run_dir: Path, data_dir: str | None, seed: 
     config = run_dir / "train_config.json"
     if not config.is_file():
         raise TrainError(f"--context redraw: {config} is missing (a train.py run's directory holds it)")
-    cfg = TrainConfig(**loading.read_json(config))
+    cfg = stored_config(loading.read_json(config), config)
     if data_dir is not None:
         cfg = dataclasses.replace(cfg, data=data_dir)
     draw_past_training(model, cfg, seed)
@@ -331,7 +345,7 @@ def world_memory(model: mv.MetaVLA, run_dir: Path, world: str, fact_text: str, s
     if not config.is_file():
         raise toy_controls.ControlError(f"--world {world}: {config} is missing (the memory is drawn from the run's "
                                         "context bank)")
-    cfg = TrainConfig(**loading.read_json(config))
+    cfg = stored_config(loading.read_json(config), config)
     if cfg.world != world:
         raise toy_controls.ControlError(f"--world {world}: the run in {run_dir} was trained in world {cfg.world!r}")
     draw_past_training(model, cfg, seed, toy_controls.parse_fact(world, fact_text))

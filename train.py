@@ -65,7 +65,7 @@ import toy_controls
 import toy_curriculum
 import toy_world
 from run_data import (RECIPES, TOY_DATA_DIR, TrainConfig, TrainError, curriculum_suites, load_suites, make_banks,
-                      refresh_context, run_plans, statistics, target_suites)
+                      refresh_context, run_plans, statistics, stored_config, target_suites)
 
 # Model fields that may be set from the command line (MAR sizes, image pipeline); the architecture
 # itself comes from `--tiny` or from the checkpoint given by `--init`.
@@ -794,7 +794,7 @@ def resumed_run(args, rank: int, lock: RunLock) -> tuple[TrainConfig, bool, dict
     if rank == 0 and Path(args.resume).is_dir():  # a missing run is refused by load_train_state
         lock.claim(Path(args.resume), "--resume")
     resume = load_train_state(Path(args.resume))
-    stored = TrainConfig(**resume["train_config"])
+    stored = stored_config(resume["train_config"], Path(args.resume) / "checkpoint" / "train_state.pt")
     trained = {f.name: getattr(stored, f.name) for f in fields(TrainConfig) if f.name not in RESUMABLE}
     if any(getattr(args, n) is not None for n in MODEL_FLAGS):  # the model is rebuilt as the run built it
         trained |= trained_model_flags(Path(args.resume), resume["model_overrides"])

@@ -817,6 +817,28 @@ def test_vision_from_reads_stage_zeros_tower_instead_of_training_it(toy, tmp_pat
         assert code == 2 and f"--vision-from {path}: {message}" in err and not (tmp_path / "c").exists()
 
 
+def test_a_run_saved_by_another_version_is_refused_in_one_line(toy, tmp_path, capsys):
+    """A train_config.json (read by evaluate.py to redraw the memory) or a train_state.pt (read by --resume) with
+    a setting this version does not know: one line naming the file and the key, exit 2, nothing changed."""
+    ckpt = run(toy, tmp_path / "meta", "--max-steps", "2", "--save-every", "1")
+    config = tmp_path / "meta" / "train_config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "a_later_flag": 1}))
+    capsys.readouterr()
+    assert evaluate.main(["--checkpoint", str(ckpt), "--suite", "toy_goal", "--trials", "1", "--tasks", "0",
+                          "--context", "redraw", "--results", str(tmp_path / "redraw.jsonl")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{config}: a_later_flag: not a setting of this version" in err[0]
+    state_path = ckpt / "train_state.pt"
+    state = torch.load(state_path, weights_only=False)
+    state["train_config"]["a_later_flag"] = 1
+    torch.save(state, state_path)
+    before = weights(ckpt)
+    assert train.main(["--resume", str(tmp_path / "meta"), "--max-steps", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{state_path}: a_later_flag: not a setting of this version" in err[0]
+    assert all(torch.equal(before[k], v) for k, v in weights(ckpt).items())
+
+
 def test_evaluation_can_take_the_context_apart(toy, tmp_path, capsys):
     """evaluate.py on a MetaVLA run: --mar off, --context shuffled and --context redraw (a draw the run never
     made, from its own context split) each run; redraw gives new pairs of the same tasks' frames. An SFT
