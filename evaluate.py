@@ -585,7 +585,10 @@ def read_results(path: Path, expected: dict) -> dict:
         except (ValueError, KeyError, TypeError) as e:
             raise EvalError(f"{path}:{n}: not a result line ({one_line(e)})") from None
         for k, now in expected.get(key, {}).items():
-            if rec.get(k) != now:
+            if k not in rec:  # no option of this version writes such a line, so only another file will do
+                raise EvalError(f"{path}:{n}: a line without {k} (written by another version of evaluate.py); "
+                                "pass another --results FILE")
+            if rec[k] != now:
                 raise EvalError(f"{path}:{n}: recorded with {k}={rec.get(k)!r}, this run has {k}={now!r}; "
                                 f"pass another --results FILE or the same options")
         done.setdefault(key, rec)

@@ -174,6 +174,12 @@ def test_center_crop_is_said_recorded_and_resume_keeps_choices_apart(tiny_checkp
     assert rc == 2 and "recorded with center_crop=True, this run has center_crop=False" in err and err.count("\n") == 1
     assert out.splitlines()[0].startswith("centre crop off: --center-crop off; the checkpoint's own setting is on: ")
     assert seen == [] and results.read_text() == recorded
+    older = tmp_path / "older.jsonl"  # a results file written before lines carried center_crop
+    older.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "center_crop"}) + "\n"
+                             for r in read_lines(results)))
+    rc, out, err, _ = run_cli(argv + ["--results", older], capsys)
+    assert rc == 2 and err.count("\n") == 1 and seen == []
+    assert f"{older}:1: a line without center_crop (written by another version of evaluate.py)" in err
     rc, _, err, _ = run_cli(argv + ["--results", tmp_path / "off.jsonl", "--center-crop", "off"], capsys)
     assert rc == 0 and seen and set(seen) == {False}, err
     assert [r["center_crop"] for r in read_lines(tmp_path / "off.jsonl")] == [False, False]
