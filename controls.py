@@ -29,6 +29,7 @@ import itertools
 import json
 import statistics
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -364,7 +365,7 @@ def chart(args, lines: list, png: Path) -> None:
                 ax.bar(x, statistics.mean(v), width, color=f"C{j}", label=c if i == 0 or c not in
                        ax.get_legend_handles_labels()[1] else None)
                 ax.scatter([x] * len(v), v, s=8, color="black", zorder=3)
-    ax.set_xticks(range(len(names)), [ROWS[n][0].replace(", ", ",\n") for n in names], fontsize=8)
+    ax.set_xticks(range(len(names)), [textwrap.fill(ROWS[n][0], 24) for n in names], fontsize=8)
     ax.set_ylabel("closed-loop success (%)")
     ax.set_ylim(0, 105)
     ax.set_title(f"{args.world}: success by the memory the policy acts with", fontsize=10)
