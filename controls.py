@@ -149,7 +149,7 @@ def add_evaluations(args, line: dict, where: Path) -> bool:
 def world_parts(line: dict):
     """A finished run's config, world suites, banks, model and plans, rebuilt from its directory."""
     run = Path(line["checkpoint"]).parent
-    cfg = run_data.stored_config(loading.read_json(run / "train_config.json"), run / "train_config.json")
+    cfg = run_data.read_train_config(run / "train_config.json")
     suites, aux = run_data.load_suites(cfg, tiny=True)
     targets, bank = run_data.make_banks(cfg, suites, aux, 0, 1)
     model = mv.MetaVLA.from_pretrained(line["checkpoint"]).eval()

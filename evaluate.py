@@ -589,7 +589,7 @@ def read_results(path: Path, expected: dict) -> dict:
                 raise EvalError(f"{path}:{n}: a line without {k} (written by another version of evaluate.py); "
                                 "pass another --results FILE")
             if rec[k] != now:
-                raise EvalError(f"{path}:{n}: recorded with {k}={rec.get(k)!r}, this run has {k}={now!r}; "
+                raise EvalError(f"{path}:{n}: recorded with {k}={rec[k]!r}, this run has {k}={now!r}; "
                                 f"pass another --results FILE or the same options")
         done.setdefault(key, rec)
     return done

@@ -174,6 +174,11 @@ def stored_config(stored: dict, where) -> TrainConfig:
         raise TrainError(f"{where}: {e}") from None
 
 
+def read_train_config(path: Path) -> TrainConfig:
+    """A run directory's train_config.json (stored_config)."""
+    return stored_config(loading.read_json(path), path)
+
+
 # ----------------------------------------------------------------------------------------------------
 # Suites and banks (paper sec. 3.2.2)
 
@@ -332,7 +337,7 @@ def fresh_context(model: mv.MetaVLA, run_dir: Path, data_dir: str | None, seed: 
     config = run_dir / "train_config.json"
     if not config.is_file():
         raise TrainError(f"--context redraw: {config} is missing (a train.py run's directory holds it)")
-    cfg = stored_config(loading.read_json(config), config)
+    cfg = read_train_config(config)
     if data_dir is not None:
         cfg = dataclasses.replace(cfg, data=data_dir)
     draw_past_training(model, cfg, seed)
@@ -345,7 +350,7 @@ def world_memory(model: mv.MetaVLA, run_dir: Path, world: str, fact_text: str, s
     if not config.is_file():
         raise toy_controls.ControlError(f"--world {world}: {config} is missing (the memory is drawn from the run's "
                                         "context bank)")
-    cfg = stored_config(loading.read_json(config), config)
+    cfg = read_train_config(config)
     if cfg.world != world:
         raise toy_controls.ControlError(f"--world {world}: the run in {run_dir} was trained in world {cfg.world!r}")
     draw_past_training(model, cfg, seed, toy_controls.parse_fact(world, fact_text))
