@@ -501,16 +501,21 @@ def crop_and_resize(x: torch.Tensor, boxes: torch.Tensor, out_hw: tuple) -> torc
 
     top, bottom, y_lerp = samples(y1, y2, H, h)
     left, right, x_lerp = samples(x1, x2, W, w)
-    img = x.permute(0, 2, 3, 1)  # (B, H, W, C)
-    b = torch.arange(B)[:, None, None]
 
-    def at(rows, cols):  # (B, h, w, C)
-        return img[b, rows[:, :, None], cols[:, None, :]]
+    # The four neighbours by two gathers each, rows then columns: the same values as indexing (b, row, col) at
+    # once, which costs more (docs/benchmarks.md)
+    def rows(r):  # (B, h) -> (B, C, h, W)
+        return x.gather(2, r[:, None, :, None].expand(B, C, h, W))
 
-    xl, yl = x_lerp[:, None, :, None], y_lerp[:, :, None, None]
-    top_row = at(top, left) + (at(top, right) - at(top, left)) * xl
-    bottom_row = at(bottom, left) + (at(bottom, right) - at(bottom, left)) * xl
-    return (top_row + (bottom_row - top_row) * yl).permute(0, 3, 1, 2)
+    def cols(img, c):  # (B, C, h, W), (B, w) -> (B, C, h, w)
+        return img.gather(3, c[:, None, None, :].expand(B, C, h, w))
+
+    upper, lower = rows(top), rows(bottom)
+    xl, yl = x_lerp[:, None, None, :], y_lerp[:, None, :, None]
+    top_left, bottom_left = cols(upper, left), cols(lower, left)
+    top_row = top_left + (cols(upper, right) - top_left) * xl
+    bottom_row = bottom_left + (cols(lower, right) - bottom_left) * xl
+    return top_row + (bottom_row - top_row) * yl
 
 
 def crop_boxes(n: int, train: bool, generator: torch.Generator | None = None) -> torch.Tensor:  # -> (n, 4)
@@ -718,6 +723,10 @@ class EpisodeDataset:
 # (docs/benchmarks.md).
 _H5_FILES: dict = {}
 _H5_DATASETS: dict = {}
+# Suites read and checked, per process: (the files with their mtime and size, filter_noops) -> what reading and
+# checking their demos gave. Evaluating many memories in one process (controls.py) opens the same suites each
+# time, and reading their demos' metadata costs about as much as a memory's rollouts (docs/benchmarks.md).
+_SUITE_INDEX: dict = {}
 
 
 def _h5(path: str) -> h5py.File:
@@ -739,11 +748,13 @@ def _h5_frames(path: str, key: str):
 
 
 def close_files() -> None:
-    """Close the cached HDF5 handles of this process (before rewriting a file, or at exit)."""
+    """Close the cached HDF5 handles of this process and forget the suites read (before rewriting a file, or at
+    exit)."""
     for k in [k for k in _H5_DATASETS if k[0] == os.getpid()]:
         del _H5_DATASETS[k]
     for k in [k for k in _H5_FILES if k[0] == os.getpid()]:
         _H5_FILES.pop(k).close()
+    _SUITE_INDEX.clear()
 
 
 def _h5_dataset(path: str, f: h5py.File, key: str):
@@ -780,10 +791,15 @@ class LiberoSuite(EpisodeDataset):
         self.name = name or (path.name if path.is_dir() else Path(path).name.removesuffix("_demo.hdf5"))
         self.filter_noops = filter_noops
         self.stored_shape, self.toy = None, None  # (H, W, 3) of every demo's frames; the toy world's files?
-        episodes, actions = [], []
-        for file in files:
-            self._read_file(str(file), episodes, actions)
-        self._index(episodes, actions)
+        key = (tuple((str(f), f.stat().st_mtime_ns, f.stat().st_size) for f in files), filter_noops)
+        if key in _SUITE_INDEX:
+            self.toy, self.stored_shape, episodes, actions = _SUITE_INDEX[key]
+        else:
+            episodes, actions = [], []
+            for file in files:
+                self._read_file(str(file), episodes, actions)
+            _SUITE_INDEX[key] = self.toy, self.stored_shape, episodes, actions
+        self._index(list(episodes), actions)
         self.image_size = None if self.toy else image_size
         self.image_shape = (image_size, image_size, 3) if self.image_size else self.stored_shape
 

@@ -130,9 +130,13 @@ def stored_dtype(files: list[Path]) -> torch.dtype:
 
 
 def save_tensors(tensors: dict, path: Path) -> None:
+    """Written beside and renamed: a reader never sees half a file, and a crash leaves the old one."""
     from safetensors.torch import save_file
 
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(path))
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp))
+    tmp.replace(path)
 
 
 def load_tensors(path: Path, names=None) -> dict:

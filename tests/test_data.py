@@ -477,6 +477,26 @@ def test_pixels_equal_the_prismatic_processor(h, w, size):
                                atol=1e-6, rtol=0)
 
 
+def test_a_suite_is_read_once_per_process_until_its_files_are_closed(toy_dir, monkeypatch):
+    data.close_files()
+    reads = []
+    read_file = data.LiberoSuite._read_file
+    monkeypatch.setattr(data.LiberoSuite, "_read_file", lambda self, path, *a: reads.append(path) or
+                        read_file(self, path, *a))
+    first = data.LiberoSuite(toy_dir / "toy_goal")
+    n = len(reads)
+    again = data.LiberoSuite(toy_dir / "toy_goal", name="again")
+    assert n == 10 and len(reads) == n  # the second: no file read, the same index
+    assert again.name == "again" and again.toy and again.stored_shape == first.stored_shape
+    np.testing.assert_array_equal(again.actions, first.actions)
+    assert [(e.source, e.key) for e in again.episodes] == [(e.source, e.key) for e in first.episodes]
+    assert again.episodes is not first.episodes  # a list of its own
+    assert len(data.LiberoSuite(toy_dir / "toy_goal", filter_noops=True).episodes) == 30 and len(reads) == 2 * n
+    data.close_files()  # forgets the suites too: the next one reads its files again
+    data.LiberoSuite(toy_dir / "toy_goal")
+    assert len(reads) == 3 * n
+
+
 @pytest.mark.parametrize("h, w", [(224, 224), (64, 64), (41, 37)])
 def test_crop_and_resize_equals_tf_kernel(h, w):
     """Float values against the float32 transcription of TF's kernel, for the centred and for random boxes."""
