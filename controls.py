@@ -3,6 +3,7 @@
     python controls.py --world hidden-embodiment      # 5 rows x seeds 7, 8, 9 into runs/controls/hidden-embodiment
     python controls.py --world hidden-goal
     python controls.py --world hidden-goal --seeds 7 --rows sft,metavla --max-steps 200  # reduced (a train.py flag)
+    python controls.py --world hidden-embodiment --jobs 2  # two rows at a time, one thread each (2 cores)
 
 The worlds (toy_controls.py) vary toy_goal so that the frame and the instruction leave one fact open (the arm's
 remounted axes, or each object's destination) and the window's demonstrations close it. Each row is
@@ -19,15 +20,20 @@ share of MAR's attention on the pairs of the frame's own task against an even sp
 stochastic row, whether the prior's mean tells the transforms apart (a nearest-mean probe) and the KL's size.
 
 Resumable as table1.py: a line in results.jsonl is not run again, a cut-off run resumes from its last save, an
-evaluation a line lacks is made next time. Writes OUT/results.jsonl, OUT/controls.md and OUT/controls.png.
+evaluation a line lacks is made next time. --jobs N runs N rows side by side, each in its own process. Writes
+OUT/results.jsonl, OUT/controls.md and OUT/controls.png.
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import itertools
 import json
+import os
+import signal
 import statistics
+import subprocess
 import sys
 import textwrap
 import time
@@ -35,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 import evaluate
 import loading
@@ -77,6 +84,9 @@ def parse_args(argv=None):
     p.add_argument("--trials", type=int, default=TRIALS, help=f"trials per task and fact (default {TRIALS})")
     p.add_argument("--facts", type=int, default=0, help="evaluate under the first N evaluation facts only (a reduced "
                    "table; default 0: all)")
+    p.add_argument("--jobs", type=int, default=1, help="rows run side by side, each in its own process with an equal "
+                   "share of the CPU threads and its output in OUT/seedS/ROW.log (default 1: one at a time, output "
+                   "here)")
     args, train_flags = p.parse_known_args(argv)
     if args.mar_alone:
         if train_flags or args.world:
@@ -86,9 +96,9 @@ def parse_args(argv=None):
         return args, []
     if not args.world:
         raise table1.TableError("give --world hidden-embodiment or --world hidden-goal (or --mar-alone)")
-    if args.trials < 1 or args.facts < 0:
-        raise table1.TableError(f"--trials {args.trials}, --facts {args.facts}: expected 1 or more, and 0 (all) or "
-                                "more")
+    if args.trials < 1 or args.facts < 0 or args.jobs < 1:
+        raise table1.TableError(f"--trials {args.trials}, --facts {args.facts}, --jobs {args.jobs}: expected 1 or "
+                                "more, 0 (all) or more, and 1 or more")
     args.out = Path(args.out or f"runs/controls/{args.world}")
     fixed = {"--recipe", "--world", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
              "--mar-reading", "--mar-attentive", "--no-mar-attentive", "--eval-trials"}
@@ -126,14 +136,29 @@ def evaluate_facts(args, ckpt: Path, facts: list, how: str, where: Path) -> dict
     return {"success_rate": float(np.mean(list(per_fact.values()))), "per_fact": per_fact}
 
 
-def add_evaluations(args, line: dict, where: Path) -> bool:
-    """The evaluations a line lacks; -> whether any was added."""
+def wanted_evaluations(args, recipe: str) -> dict:
+    """{evaluation: the facts it runs under} for a row of `recipe`."""
     facts = toy_controls.eval_facts(args.world)[:args.facts or None]
     wanted = {"matched": facts}
-    if line["recipe"] != "sft":
+    if recipe != "sft":
         wanted |= {how: facts for how in EVALUATIONS}
     if args.world == "hidden-embodiment":
         wanted["held-out"] = [toy_controls.HELD_OUT]
+    return wanted
+
+
+def inside_measure(args, line: dict) -> str | None:
+    """What a line measures inside the model beyond its evaluations: "attention", "probe" or None."""
+    if args.world == "hidden-goal" and line["recipe"] != "sft" and line["row"] != "metavla-np":
+        return "attention"
+    if args.world == "hidden-embodiment" and line["row"] == "metavla-stochastic":
+        return "probe"
+    return None
+
+
+def add_evaluations(args, line: dict, where: Path) -> bool:
+    """The evaluations a line lacks; -> whether any was added."""
+    wanted = wanted_evaluations(args, line["recipe"])
     evaluations = line.setdefault("evaluations", {})
     missing = [how for how in wanted if how not in evaluations]
     for how in missing:
@@ -275,11 +300,30 @@ def mar_alone(sets: int, K: int, lr: float, steps: int = 3000, seed: int = 0, x_
 # The table
 
 
+@contextlib.contextmanager
+def results_lock(out: Path):
+    """OUT/.results.lock held (flock): rows run side by side (--jobs) each rewrite results.jsonl."""
+    with open(out / ".results.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
+def save_line(results_path: Path, line: dict) -> None:
+    """Write one row's line into results.jsonl; the other lines as the file holds them now (a row beside this
+    one may have written its own since this process read the file)."""
+    with results_lock(results_path.parent):
+        done = table1.read_results(results_path)
+        done[(line["row"], line["seed"])] = line
+        table1.write_results(results_path, done)
+
+
 def run_table(args, train_flags) -> list:
     out = args.out
     results_path = out / "results.jsonl"
     done = table1.read_results(results_path)
     out.mkdir(parents=True, exist_ok=True)
+    if args.jobs > 1:
+        return run_side_by_side(args, train_flags, done)
     for seed in args.seeds:
         tower = table1.seed_tower(out, seed)  # None: the seed's first row trains stage 0
         for name in args.rows:
@@ -293,19 +337,83 @@ def run_table(args, train_flags) -> list:
                                       "steps": summary["steps"], "train_seconds": summary["seconds"],
                                       "checkpoint": summary["checkpoint"], "vision_from": summary.get("vision_from"),
                                       "wall_seconds": round(time.time() - t0, 1)}
-                table1.write_results(results_path, done)
+                save_line(results_path, done[(name, seed)])
             tower = tower or (trained_tower if trained_tower.exists() else None)
             line = done[(name, seed)]
             if add_evaluations(args, line, where):
-                table1.write_results(results_path, done)
-            attentive = line["recipe"] != "sft" and name != "metavla-np"
-            if args.world == "hidden-goal" and attentive and "attention" not in line:
-                line["attention"] = attention_share(line)
-                table1.write_results(results_path, done)
-            if args.world == "hidden-embodiment" and name == "metavla-stochastic" and "probe" not in line:
-                line["probe"] = latent_probe(line)
-                table1.write_results(results_path, done)
+                save_line(results_path, line)
+            inside = inside_measure(args, line)
+            if inside and inside not in line:
+                line[inside] = attention_share(line) if inside == "attention" else latent_probe(line)
+                save_line(results_path, line)
     return [done[(n, s)] for n in args.rows for s in args.seeds]
+
+
+def has_all(args, line: dict | None) -> bool:
+    """Whether a row's line holds everything the table asks of it (trained, evaluated, looked inside)."""
+    if line is None or not set(wanted_evaluations(args, line["recipe"])) <= set(line.get("evaluations", {})):
+        return False
+    inside = inside_measure(args, line)
+    return inside is None or inside in line
+
+
+def run_side_by_side(args, train_flags, done: dict) -> list:
+    """--jobs N: each row not yet done is `controls.py` for that row and seed alone, N at a time, each with an
+    equal share of the CPU threads and its output in OUT/seedS/ROW.log. A seed's rows wait for the stage-0 tower
+    of the one that trains it (the first row, unless a tower exists). Each row writes its own line (save_line)."""
+    out = args.out
+    todo = [(seed, name) for seed in args.seeds for name in args.rows if not has_all(args, done.get((name, seed)))]
+    towers = {}  # seed -> the row that trains its tower: its first row still to run, where the seed has no tower
+    for seed, name in todo:
+        if table1.seed_tower(out, seed) is None:
+            towers.setdefault(seed, name)
+    threads = str(max(1, (os.cpu_count() or 1) // args.jobs))
+    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+    here = str(Path(__file__).resolve().parent)
+    code = f"import sys; sys.path.insert(0, {here!r}); import controls; sys.exit(controls.main(sys.argv[1:], False))"
+    running: dict = {}  # (seed, name) -> (process, log path, start time)
+    bar = tqdm(total=len(todo), desc=f"{args.world} rows", unit="row")
+    try:
+        while todo or running:
+            for seed in [s for s in towers if table1.seed_tower(out, s) is not None]:
+                del towers[seed]  # stage 0 is over (train.py writes the tower when it is): the others may start
+            ready = [t for t in todo if t[0] not in towers or towers[t[0]] == t[1]]
+            for seed, name in ready[:args.jobs - len(running)]:
+                todo.remove((seed, name))
+                log = out / f"seed{seed}" / f"{name}.log"
+                log.parent.mkdir(parents=True, exist_ok=True)
+                argv = ["--world", args.world, "--seeds", str(seed), "--rows", name, "--out", str(out),
+                        "--trials", str(args.trials), "--facts", str(args.facts), *train_flags]
+                with open(log, "a") as f:
+                    # its own process group: stopping it stops its train.py too
+                    process = subprocess.Popen([sys.executable, "-c", code, *argv], stdout=f, stderr=f, env=env,
+                                               start_new_session=True)
+                running[(seed, name)] = process, log, time.time()
+                bar.write(f"controls: {args.world}, {name}, seed {seed}: started, {threads} thread(s) (log {log})",
+                          file=sys.stderr)
+            time.sleep(1)
+            for (seed, name), (process, log, t0) in list(running.items()):
+                if process.poll() is None:
+                    continue
+                del running[(seed, name)]
+                if process.returncode != 0:
+                    raise table1.TableError(f"row {name}, seed {seed} failed (exit {process.returncode}); its last "
+                                            f"line: {last_line(log)} (all of it in {log})")
+                bar.update()
+                bar.write(f"controls: {args.world}, {name}, seed {seed}: done in {(time.time() - t0) / 60:.0f} min",
+                          file=sys.stderr)
+    finally:
+        for process, _, _ in running.values():  # an error or ^C: the others stop too; each resumes next time
+            os.killpg(process.pid, signal.SIGTERM)
+            process.wait()
+        bar.close()
+    done = table1.read_results(args.out / "results.jsonl")
+    return [done[(n, s)] for n in args.rows for s in args.seeds]
+
+
+def last_line(path: Path) -> str:
+    lines = [line for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    return lines[-1].strip() if lines else "(empty)"
 
 
 COLUMNS = ("matched", "mismatched", "shuffled", "mar-off", "held-out")
@@ -398,7 +506,8 @@ def run_mar_alone(args) -> str:
                                   "not read; 4: the other sign read)."]) + "\n"
 
 
-def main(argv=None) -> int:
+def main(argv=None, table: bool = True) -> int:
+    """`table=False`: a row of run_side_by_side's, its line written and the table left to the caller."""
     try:
         args, train_flags = parse_args(argv)
         if args.mar_alone:
@@ -410,6 +519,8 @@ def main(argv=None) -> int:
     except table1.TableError as e:
         sys.stderr.write(f"controls.py: error: {e}\n")
         return 2
+    if not table:
+        return 0
     text = markdown(args, lines)
     (args.out / "controls.md").write_text(text)
     chart(args, lines, args.out / "controls.png")

@@ -188,3 +188,39 @@ def test_a_reduced_table_of_each_world_runs_end_to_end(world, toy, tmp_path, cap
     capsys.readouterr()
     assert controls.main(argv) == 0  # resumed: nothing to train or evaluate again
     assert "controls:" not in capsys.readouterr().err
+
+
+def test_rows_side_by_side_wait_for_their_seeds_tower_and_write_one_table(toy, tmp_path, capsys):
+    import controls
+
+    out = tmp_path / "jobs"
+    argv = ["--world", "hidden-embodiment", "--seeds", "7,8", "--rows", "sft,metavla", "--out", str(out), "--trials",
+            "1", "--facts", "1", "--jobs", "2", "--data", str(toy), "--max-steps", "2", "--K", "1", *FAST]
+    assert controls.main(argv) == 0
+    lines = {(r["row"], r["seed"]): r for r in map(json.loads, (out / "results.jsonl").read_text().splitlines())}
+    assert set(lines) == {(row, seed) for row in ("sft", "metavla") for seed in (7, 8)}
+    for seed in (7, 8):  # each seed's MetaVLA row read the tower its SFT row trained, not the other seed's
+        assert lines[("metavla", seed)]["vision_from"] == str(out / f"seed{seed}" / "sft" / train.VISION_TOWER)
+        assert set(lines[("metavla", seed)]["evaluations"]) == {"matched", "mismatched", "shuffled", "mar-off",
+                                                                "held-out"}
+        assert "trained 2 steps" in (out / f"seed{seed}" / "sft.log").read_text()
+    table = (out / "controls.md").read_text()
+    assert "| SFT |" in table and "| MetaVLA, read once |" in table
+    err = capsys.readouterr().err
+    assert err.count(": started, 1 thread(s)") == 4
+    assert controls.main(argv) == 0  # resumed: every row has its line, nothing is started again
+    assert "started" not in capsys.readouterr().err
+
+
+def test_a_row_that_fails_side_by_side_names_itself_and_its_log(toy, tmp_path, capsys):
+    import controls
+
+    out = tmp_path / "jobs"
+    (out / "seed7").mkdir(parents=True)
+    (out / "seed7" / "sft").write_text("not a run directory")  # train.py refuses it as --out
+    argv = ["--world", "hidden-goal", "--seeds", "7", "--rows", "sft,metavla", "--out", str(out), "--jobs", "2",
+            "--data", str(toy), "--max-steps", "2", *FAST]
+    assert controls.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("controls.py: error: row sft, seed 7 failed (exit 2)") and "sft.log" in err
+    assert not (out / "results.jsonl").exists()
