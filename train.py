@@ -887,11 +887,16 @@ def finish_run(r: Run) -> dict:
     training_context = model.context  # resume continues from the memory the loop last trained with
     acting_context(r)
     summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux, **r.stages}
+    # A run resumed where it had ended trains nothing: its checkpoint already holds these weights, and saving them
+    # again would give them a new weights_stamp, under which the evaluations they already made would be refused.
+    new_weights = r.start < cfg.max_steps or cfg.merge_lora
     if r.is_main:
         r.metrics_file.close()
         run = {**r.meta, "last_draw": r.last_draw, "training_context": training_context}
-        ckpt = save_checkpoint(model, cfg, run, cfg.max_steps, r.optimizer, r.target_bank, context_bank, r.generator,
-                               merge=cfg.merge_lora)
+        ckpt = out / "checkpoint"
+        if new_weights:
+            save_checkpoint(model, cfg, run, cfg.max_steps, r.optimizer, r.target_bank, context_bank, r.generator,
+                            merge=cfg.merge_lora)
         plot_curves(out / "metrics.jsonl", out / "curves.png")
         last = loading.read_jsonl(out / "metrics.jsonl")[-1]
         summary.update(checkpoint=str(ckpt),
@@ -902,7 +907,7 @@ def finish_run(r: Run) -> dict:
         if cfg.eval_every:
             curve_row(r, ckpt, cfg.max_steps)
         if cfg.eval_trials:
-            if r.start < cfg.max_steps:  # new weights: results an earlier run left in OUT (same flags) are not theirs
+            if new_weights:  # results an earlier run left in OUT (same flags) are not theirs
                 for old in [out / "eval_results.jsonl", *out.glob("eval_results_*.jsonl")]:  # a --world's: per fact
                     old.unlink(missing_ok=True)
             summary.update(closed_loop(ckpt, sorted(target_suites(cfg, r.suites)), cfg.eval_trials, r.device,
