@@ -585,7 +585,11 @@ class Run:
     metrics_file: object
     lock: RunLock  # the claim on --out, released when the run ends
     window: list = field(default_factory=list)
-    t0: float = 0.0
+    t0: float = 0.0  # when the run would have started had it not been cut off: seconds count the whole run's
+    seconds_before: float = 0.0  # a resumed run's seconds up to its save
+
+    def seconds(self) -> float:
+        return time.time() - self.t0
 
     @property
     def is_main(self) -> bool:
@@ -615,7 +619,7 @@ class Run:
         self.window.append(row)
         if self.is_main and ((step + 1) % self.cfg.log_every == 0 or step + 1 == self.cfg.max_steps):
             mean = {k: float(np.mean([r[k] for r in self.window])) for k in self.window[0]}
-            line = {"step": step + 1, **mean, "seconds": round(time.time() - self.t0, 2)}
+            line = {"step": step + 1, **mean, "seconds": round(self.seconds(), 2)}
             self.metrics_file.write(json.dumps(line) + "\n")
             self.metrics_file.flush()
             bar.set_postfix(loss=f"{mean['loss']:.3f}", acc=f"{mean['action_accuracy']:.3f}",
@@ -643,7 +647,7 @@ class Run:
         check_weights(self.model, step)  # on every rank: non-finite weights are never written
         if self.is_main:
             save_checkpoint(self.model, self.cfg, {**self.meta, "last_draw": self.last_draw,
-                                                   "training_context": self.model.context},
+                                                   "training_context": self.model.context, "seconds": self.seconds()},
                             step, self.optimizer, self.target_bank, self.context_bank, self.generator)
 
 
@@ -675,7 +679,7 @@ def train(argv=None) -> dict:
         if cfg.eval_every and (i + 1) % cfg.eval_every == 0 and i + 1 < cfg.max_steps:
             r.curve_point(i + 1)
 
-    r.t0 = time.time()
+    r.t0 = time.time() - r.seconds_before
     with r.lock:  # --out is given back however the run ends (a killed process's lock goes with it)
         loop.run(r.optimizer, cfg.max_steps, lambda i: loop.lr_at(cfg, i), step, after=after, start=r.start,
                  show=r.is_main)
@@ -756,7 +760,8 @@ def _start_run(argv, lock: RunLock) -> Run:
         metrics_file = open(out / "metrics.jsonl", "a" if run.resume else "w")
     meta = {"tiny": run.tiny, "model_overrides": run.overrides}
     return Run(cfg, meta, rank, world, run.device, suites, model, net, optimizer, target_bank, context_bank, generator,
-               plans, stages, start, last_draw, out, metrics_file, lock)
+               plans, stages, start, last_draw, out, metrics_file, lock,
+               seconds_before=run.resume.get("seconds", 0.0) if run.resume else 0.0)
 
 
 def read_input(argv, rank: int, world: int, local: int, lock: RunLock) -> RunInput:
@@ -882,7 +887,7 @@ def write_run_files(run: RunInput, out: Path, start: int, vision_tower: dict | N
 def finish_run(r: Run) -> dict:
     """The final checkpoint (with the context memory a policy acts with), the curves, the closing evaluation."""
     cfg, model, context_bank, out = r.cfg, r.model, r.context_bank, r.out
-    seconds = time.time() - r.t0
+    seconds = r.seconds()
     check_weights(model, cfg.max_steps)
     training_context = model.context  # resume continues from the memory the loop last trained with
     acting_context(r)
@@ -892,7 +897,7 @@ def finish_run(r: Run) -> dict:
     new_weights = r.start < cfg.max_steps or cfg.merge_lora
     if r.is_main:
         r.metrics_file.close()
-        run = {**r.meta, "last_draw": r.last_draw, "training_context": training_context}
+        run = {**r.meta, "last_draw": r.last_draw, "training_context": training_context, "seconds": seconds}
         ckpt = out / "checkpoint"
         if new_weights:
             save_checkpoint(model, cfg, run, cfg.max_steps, r.optimizer, r.target_bank, context_bank, r.generator,
@@ -901,7 +906,8 @@ def finish_run(r: Run) -> dict:
         last = loading.read_jsonl(out / "metrics.jsonl")[-1]
         summary.update(checkpoint=str(ckpt),
                        **{k: round(last[k], 4) for k in ("imitation_loss", "action_accuracy", "l1_loss")})
-        print(f"trained {cfg.max_steps - r.start} steps in {seconds:.0f} s: accuracy {last['action_accuracy']:.3f}, "
+        resumed = f", {r.start} of them before --resume" if r.start else ""
+        print(f"trained {cfg.max_steps} steps in {seconds:.0f} s{resumed}: accuracy {last['action_accuracy']:.3f}, "
               f"imitation loss {last['imitation_loss']:.3f}, L1 {last['l1_loss']:.4f}\n"
               f"checkpoint {ckpt}\ncurves {out / 'curves.png'}", file=sys.stderr)
         if cfg.eval_every:

@@ -132,6 +132,7 @@ def assert_same_run(straight: Path, split: Path, differ=("out",)):
     for state in states:
         for flag in differ:  # each run's own directory, and what is allowed to differ
             state["train_config"].pop(flag)
+        assert state.pop("seconds") > 0  # the wall time it took, which no two runs share
     assert states[0]["optimizer"]["state"] and states[0]["context_bank"] is not None
     assert_same(*states)
 
@@ -777,15 +778,15 @@ def test_closed_loop_evaluation_after_training(toy, tmp_path, capsys):
 def test_a_run_resumed_where_it_ended_keeps_its_checkpoint_and_evaluations(toy, tmp_path, capsys):
     """Resuming a finished run (as table1.py and controls.py do when cut off after a run ended, before its line
     was kept) trains nothing, so its checkpoint stays as it was, and the closing evaluation resumes the episodes it
-    already ran instead of refusing them as another checkpoint's."""
+    already ran instead of refusing them as another checkpoint's. Its seconds are still the whole run's."""
     flags = ["--data", str(toy), "--out", str(tmp_path), "--max-steps", "1", "--eval-trials", "1", "--each", "toy_goal"]
-    assert train.main(FAST + flags) == 0
+    assert train.main(FAST + flags + ["--json"]) == 0
+    first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     results, stamp = tmp_path / "eval_results.jsonl", evaluate.weights_stamp(str(tmp_path / "checkpoint"))
     lines = [json.loads(line) for line in results.read_text().splitlines()]
     assert len(lines) == 10 and all(r["weights"] == stamp for r in lines)
     # Cut off during its evaluation: nine episodes kept, all marked successes so that their reuse shows
     results.write_text("".join(json.dumps({**r, "success": True}) + "\n" for r in lines[:9]))
-    capsys.readouterr()
     assert train.main(["--resume", str(tmp_path), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert evaluate.weights_stamp(str(tmp_path / "checkpoint")) == stamp
@@ -793,6 +794,7 @@ def test_a_run_resumed_where_it_ended_keeps_its_checkpoint_and_evaluations(toy, 
     assert again[:9] == [{**r, "success": True} for r in lines[:9]]
     assert {**again[9], "seconds": 0} == {**lines[9], "seconds": 0}  # the one episode run again, as it ran
     assert summary["per_suite"]["toy_goal"] == (9 + lines[9]["success"]) / 10
+    assert summary["seconds"] >= first["seconds"] > 0
 
 
 def test_sft_imitates_metavlas_target_demos_and_samples_tasks_with_aux(toy):
