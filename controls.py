@@ -85,8 +85,8 @@ def parse_args(argv=None):
     p.add_argument("--facts", type=int, default=0, help="evaluate under the first N evaluation facts only (a reduced "
                    "table; default 0: all)")
     p.add_argument("--jobs", type=int, default=1, help="rows run side by side, each in its own process with an equal "
-                   "share of the CPU threads and its output in OUT/seedS/ROW.log (default 1: one at a time, output "
-                   "here)")
+                   "share of the CPU cores (at most one row a core) and its output in OUT/seedS/ROW.log (default 1: one "
+                   "at a time, output here)")
     args, train_flags = p.parse_known_args(argv)
     if args.mar_alone:
         if train_flags or args.world:
@@ -99,6 +99,9 @@ def parse_args(argv=None):
     if args.trials < 1 or args.facts < 0 or args.jobs < 1:
         raise table1.TableError(f"--trials {args.trials}, --facts {args.facts}, --jobs {args.jobs}: expected 1 or "
                                 "more, 0 (all) or more, and 1 or more")
+    if args.jobs > cpu_cores():  # two torch processes sharing a core can each run many times slower, not 2x
+        raise table1.TableError(f"--jobs {args.jobs}: more rows side by side than the {cpu_cores()} CPU cores this "
+                                f"process may use; give at most --jobs {cpu_cores()}")
     args.out = Path(args.out or f"runs/controls/{args.world}")
     fixed = {"--recipe", "--world", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
              "--mar-reading", "--mar-attentive", "--no-mar-attentive", "--eval-trials"}
@@ -367,7 +370,7 @@ def run_side_by_side(args, train_flags, done: dict) -> list:
     for seed, name in todo:
         if table1.seed_tower(out, seed) is None:
             towers.setdefault(seed, name)
-    threads = str(max(1, (os.cpu_count() or 1) // args.jobs))
+    threads = str(cpu_cores() // args.jobs)
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
     here = str(Path(__file__).resolve().parent)
     code = f"import sys; sys.path.insert(0, {here!r}); import controls; sys.exit(controls.main(sys.argv[1:], False))"
@@ -409,6 +412,11 @@ def run_side_by_side(args, train_flags, done: dict) -> list:
         bar.close()
     done = table1.read_results(args.out / "results.jsonl")
     return [done[(n, s)] for n in args.rows for s in args.seeds]
+
+
+def cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity, which a container or taskset may narrow)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def last_line(path: Path) -> str:
