@@ -85,8 +85,8 @@ def parse_args(argv=None):
     p.add_argument("--facts", type=int, default=0, help="evaluate under the first N evaluation facts only (a reduced "
                    "table; default 0: all)")
     p.add_argument("--jobs", type=int, default=1, help="rows run side by side, each in its own process with an equal "
-                   "share of the CPU cores (at most one row a core) and its output in OUT/seedS/ROW.log (default 1: one "
-                   "at a time, output here)")
+                   "share of the CPU cores (at most one row a core) and its output in OUT/seedS/ROW.log (default 1: "
+                   "one at a time, output here)")
     args, train_flags = p.parse_known_args(argv)
     if args.mar_alone:
         if train_flags or args.world:
