@@ -99,9 +99,10 @@ def parse_args(argv=None):
     if args.trials < 1 or args.facts < 0 or args.jobs < 1:
         raise table1.TableError(f"--trials {args.trials}, --facts {args.facts}, --jobs {args.jobs}: expected 1 or "
                                 "more, 0 (all) or more, and 1 or more")
-    if args.jobs > cpu_cores():  # two torch processes sharing a core can each run many times slower, not 2x
-        raise table1.TableError(f"--jobs {args.jobs}: more rows side by side than the {cpu_cores()} CPU cores this "
-                                f"process may use; give at most --jobs {cpu_cores()}")
+    cores = cpu_cores()
+    if args.jobs > cores:  # two torch processes sharing a core can each run many times slower, not 2x
+        raise table1.TableError(f"--jobs {args.jobs}: more rows side by side than the {cores} CPU cores this "
+                                f"process may use; give at most --jobs {cores}")
     args.out = Path(args.out or f"runs/controls/{args.world}")
     fixed = {"--recipe", "--world", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
              "--mar-reading", "--mar-attentive", "--no-mar-attentive", "--eval-trials"}
@@ -362,7 +363,7 @@ def has_all(args, line: dict | None) -> bool:
 
 def run_side_by_side(args, train_flags, done: dict) -> list:
     """--jobs N: each row not yet done is `controls.py` for that row and seed alone, N at a time, each with an
-    equal share of the CPU threads and its output in OUT/seedS/ROW.log. A seed's rows wait for the stage-0 tower
+    equal share of the CPU cores and its output in OUT/seedS/ROW.log. A seed's rows wait for the stage-0 tower
     of the one that trains it (the first row, unless a tower exists). Each row writes its own line (save_line)."""
     out = args.out
     todo = [(seed, name) for seed in args.seeds for name in args.rows if not has_all(args, done.get((name, seed)))]

@@ -585,7 +585,7 @@ class Run:
     metrics_file: object
     lock: RunLock  # the claim on --out, released when the run ends
     window: list = field(default_factory=list)
-    t0: float = 0.0  # when the run would have started had it not been cut off: seconds count the whole run's
+    t0: float = 0.0  # the start, moved back by seconds_before on a resume: seconds() is the whole run's
     seconds_before: float = 0.0  # a resumed run's seconds up to its save
 
     def seconds(self) -> float:
