@@ -283,8 +283,9 @@ def set_rng_state(state: dict, generator: torch.Generator):
 
 def save_checkpoint(model, cfg, run: dict, step, optimizer, target_bank, context_bank, generator, merge=False):
     """OUT/checkpoint: the model directory plus train_state.pt, replaced atomically. `run` holds what
-    rebuilds the same model on resume (--tiny, the model flags), the context bank's state before its last
-    draw, and the context pairs training was using (the final checkpoint's own memory is re-encoded)."""
+    rebuilds the same model on resume (--tiny, the model flags), the figures of stages 0 and 1 (for a resumed
+    run's summary), the context bank's state before its last draw, and the context pairs training was using (the
+    final checkpoint's own memory is re-encoded)."""
     state = {"step": step, "train_config": dataclasses.asdict(cfg), **run, "optimizer": optimizer.state_dict(),
              "rng": rng_state(generator), "target_bank": target_bank.state_dict(),
              "context_bank": context_bank.state_dict() if context_bank else None}
@@ -731,8 +732,8 @@ def _start_run(argv, lock: RunLock) -> Run:
         plans = run_plans(cfg, suites, aux, model)
         if run.vision_from is not None:
             load_vision_tower(model, run.vision_from)
-    if run.resume:  # the checkpoint holds what the curriculum made
-        stages, vision_tower = {}, None
+    if run.resume:  # the checkpoint holds what the curriculum made, and its figures for the summary
+        stages, vision_tower = run.resume.get("stages", {}), None
         if cfg.freeze_vision:
             model.towers.requires_grad_(False)
     else:
@@ -758,7 +759,7 @@ def _start_run(argv, lock: RunLock) -> Run:
               f"{n_trainable / 1e6:.2f}M trainable of {sum(p.numel() for p in model.parameters()) / 1e6:.2f}M | "
               f"device {run.device} x {world}", file=sys.stderr)
         metrics_file = open(out / "metrics.jsonl", "a" if run.resume else "w")
-    meta = {"tiny": run.tiny, "model_overrides": run.overrides}
+    meta = {"tiny": run.tiny, "model_overrides": run.overrides, "stages": stages}
     return Run(cfg, meta, rank, world, run.device, suites, model, net, optimizer, target_bank, context_bank, generator,
                plans, stages, start, last_draw, out, metrics_file, lock,
                seconds_before=run.resume.get("seconds", 0.0) if run.resume else 0.0)

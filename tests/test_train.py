@@ -133,6 +133,7 @@ def assert_same_run(straight: Path, split: Path, differ=("out",)):
         for flag in differ:  # each run's own directory, and what is allowed to differ
             state["train_config"].pop(flag)
         assert state.pop("seconds") > 0  # the wall time it took, which no two runs share
+        state["stages"] = {k: v for k, v in state["stages"].items() if not k.endswith("_seconds")}  # stage 0's too
     assert states[0]["optimizer"]["state"] and states[0]["context_bank"] is not None
     assert_same(*states)
 
@@ -778,7 +779,8 @@ def test_closed_loop_evaluation_after_training(toy, tmp_path, capsys):
 def test_a_run_resumed_where_it_ended_keeps_its_checkpoint_and_evaluations(toy, tmp_path, capsys):
     """Resuming a finished run (as table1.py and controls.py do when cut off after a run ended, before its line
     was kept) trains nothing, so its checkpoint stays as it was, and the closing evaluation resumes the episodes it
-    already ran instead of refusing them as another checkpoint's. Its seconds are still the whole run's."""
+    already ran instead of refusing them as another checkpoint's. Its seconds are still the whole run's, and its
+    summary still holds stage 0's figures."""
     flags = ["--data", str(toy), "--out", str(tmp_path), "--max-steps", "1", "--eval-trials", "1", "--each", "toy_goal"]
     assert train.main(FAST + flags + ["--json"]) == 0
     first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -795,6 +797,8 @@ def test_a_run_resumed_where_it_ended_keeps_its_checkpoint_and_evaluations(toy, 
     assert {**again[9], "seconds": 0} == {**lines[9], "seconds": 0}  # the one episode run again, as it ran
     assert summary["per_suite"]["toy_goal"] == (9 + lines[9]["success"]) / 10
     assert summary["seconds"] >= first["seconds"] > 0
+    stage0 = {k: v for k, v in first.items() if k.startswith("vision_")}
+    assert stage0 and {k: summary.get(k) for k in stage0} == stage0  # stage 0's figures, though it did not rerun
 
 
 def test_sft_imitates_metavlas_target_demos_and_samples_tasks_with_aux(toy):
