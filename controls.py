@@ -99,7 +99,7 @@ def parse_args(argv=None):
     if args.trials < 1 or args.facts < 0 or args.jobs < 1:
         raise table1.TableError(f"--trials {args.trials}, --facts {args.facts}, --jobs {args.jobs}: expected 1 or "
                                 "more, 0 (all) or more, and 1 or more")
-    cores = cpu_cores()
+    cores = evaluate.cpu_cores()
     if args.jobs > cores:  # two torch processes sharing a core can each run many times slower, not 2x
         raise table1.TableError(f"--jobs {args.jobs}: more rows side by side than the {cores} CPU cores this "
                                 f"process may use; give at most --jobs {cores}")
@@ -371,7 +371,7 @@ def run_side_by_side(args, train_flags, done: dict) -> list:
     for seed, name in todo:
         if table1.seed_tower(out, seed) is None:
             towers.setdefault(seed, name)
-    threads = str(cpu_cores() // args.jobs)
+    threads = str(evaluate.cpu_cores() // args.jobs)
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
     here = str(Path(__file__).resolve().parent)
     code = f"import sys; sys.path.insert(0, {here!r}); import controls; sys.exit(controls.main(sys.argv[1:], False))"
@@ -413,11 +413,6 @@ def run_side_by_side(args, train_flags, done: dict) -> list:
         bar.close()
     done = table1.read_results(args.out / "results.jsonl")
     return [done[(n, s)] for n in args.rows for s in args.seeds]
-
-
-def cpu_cores() -> int:
-    """The CPU cores this process may run on (its affinity, which a container or taskset may narrow)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def last_line(path: Path) -> str:

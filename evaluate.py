@@ -686,6 +686,12 @@ def _worker(spec: RunSpec, episodes: list, queue, index: int):
     queue.put(("exit", index))
 
 
+def cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity, which a container or taskset may narrow below
+    os.cpu_count()): the workers, and controls.py's rows side by side, share these."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def run_parallel(spec: RunSpec, episodes: list, workers: int, handle, target=None):
     """Split the episodes into `workers` contiguous chunks (tasks stay together, so environments are
     reused) and run each in a spawned process; `handle` receives every message in the main process.
@@ -934,7 +940,7 @@ def evaluate(argv=None) -> dict:
         device = str(metavla.torch_device(args.device))
     except ValueError as e:
         raise EvalError(f"--device {e}") from None
-    threads = max(1, (os.cpu_count() or 1) // args.workers) if args.workers > 1 else None
+    threads = max(1, cpu_cores() // args.workers) if args.workers > 1 else None
     center_crop = None
     if checkpoint:
         center_crop, line = resolve_center_crop(args.center_crop, checkpoint)

@@ -193,7 +193,7 @@ def test_a_reduced_table_of_each_world_runs_end_to_end(world, toy, tmp_path, cap
 def test_rows_side_by_side_wait_for_their_seeds_tower_and_write_one_table(toy, tmp_path, capsys, monkeypatch):
     import controls
 
-    monkeypatch.setattr(controls, "cpu_cores", lambda: 2)  # the same threads a row on every machine
+    monkeypatch.setattr(evaluate, "cpu_cores", lambda: 2)  # the same threads a row on every machine
     out = tmp_path / "jobs"
     argv = ["--world", "hidden-embodiment", "--seeds", "7,8", "--rows", "sft,metavla", "--out", str(out), "--trials",
             "1", "--facts", "1", "--jobs", "2", "--data", str(toy), "--max-steps", "2", "--K", "1", *FAST]
@@ -216,7 +216,7 @@ def test_rows_side_by_side_wait_for_their_seeds_tower_and_write_one_table(toy, t
 def test_a_row_that_fails_side_by_side_names_itself_and_its_log(toy, tmp_path, capsys, monkeypatch):
     import controls
 
-    monkeypatch.setattr(controls, "cpu_cores", lambda: 2)
+    monkeypatch.setattr(evaluate, "cpu_cores", lambda: 2)
     out = tmp_path / "jobs"
     (out / "seed7").mkdir(parents=True)
     (out / "seed7" / "sft").write_text("not a run directory")  # train.py refuses it as --out
@@ -231,7 +231,7 @@ def test_a_row_that_fails_side_by_side_names_itself_and_its_log(toy, tmp_path, c
 def test_more_rows_side_by_side_than_cores_is_refused(tmp_path, capsys):
     import controls
 
-    cores = controls.cpu_cores()
+    cores = evaluate.cpu_cores()
     assert controls.main(["--world", "hidden-goal", "--jobs", str(cores + 1), "--out", str(tmp_path / "t")]) == 2
     err = capsys.readouterr().err.strip()
     assert err == (f"controls.py: error: --jobs {cores + 1}: more rows side by side than the {cores} CPU cores this "
