@@ -796,7 +796,8 @@ def test_a_run_resumed_where_it_ended_keeps_its_checkpoint_and_evaluations(toy, 
     assert again[:9] == [{**r, "success": True} for r in lines[:9]]
     assert {**again[9], "seconds": 0} == {**lines[9], "seconds": 0}  # the one episode run again, as it ran
     assert summary["per_suite"]["toy_goal"] == (9 + lines[9]["success"]) / 10
-    assert summary["seconds"] >= first["seconds"] > 0
+    before = torch.load(tmp_path / "checkpoint" / "train_state.pt", weights_only=False)["seconds"]
+    assert before > 0 and summary["seconds"] >= round(before, 1) >= first["seconds"]  # a 1-step run may round to 0.0
     stage0 = {k: v for k, v in first.items() if k.startswith("vision_")}
     assert stage0 and {k: summary.get(k) for k in stage0} == stage0  # stage 0's figures, though it did not rerun
 
