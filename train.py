@@ -567,7 +567,7 @@ class Run:
     """Everything the loop needs, set up by `start_run`: the model, the banks, the optimiser and where to write."""
 
     cfg: TrainConfig
-    meta: dict  # what the checkpoint records about the run: tiny, model overrides
+    meta: dict  # what the checkpoint records about the run: tiny, model overrides, the figures of stages 0 and 1
     rank: int
     world: int
     device: torch.device
@@ -579,7 +579,6 @@ class Run:
     context_bank: data.ContextBank | None
     generator: torch.Generator  # image augmentation
     plans: dict | None  # the toy plan tokens' labels per dataset (toy_curriculum), None without plan tokens
-    stages: dict  # stages 0 and 1: their figures join the summary
     start: int
     last_draw: dict | None
     out: Path
@@ -761,7 +760,7 @@ def _start_run(argv, lock: RunLock) -> Run:
         metrics_file = open(out / "metrics.jsonl", "a" if run.resume else "w")
     meta = {"tiny": run.tiny, "model_overrides": run.overrides, "stages": stages}
     return Run(cfg, meta, rank, world, run.device, suites, model, net, optimizer, target_bank, context_bank, generator,
-               plans, stages, start, last_draw, out, metrics_file, lock,
+               plans, start, last_draw, out, metrics_file, lock,
                seconds_before=run.resume.get("seconds", 0.0) if run.resume else 0.0)
 
 
@@ -892,7 +891,8 @@ def finish_run(r: Run) -> dict:
     check_weights(model, cfg.max_steps)
     training_context = model.context  # resume continues from the memory the loop last trained with
     acting_context(r)
-    summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux, **r.stages}
+    summary = {"steps": cfg.max_steps, "seconds": round(seconds, 1), "recipe": cfg.recipe, "aux": cfg.aux,
+               **r.meta["stages"]}
     # A run resumed where it had ended trains nothing: its checkpoint already holds these weights, and saving them
     # again would give them a new weights_stamp, under which the evaluations they already made would be refused.
     new_weights = r.start < cfg.max_steps or cfg.merge_lora

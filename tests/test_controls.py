@@ -193,7 +193,7 @@ def test_a_reduced_table_of_each_world_runs_end_to_end(world, toy, tmp_path, cap
 def test_rows_side_by_side_wait_for_their_seeds_tower_and_write_one_table(toy, tmp_path, capsys, monkeypatch):
     import controls
 
-    monkeypatch.setattr(evaluate, "cpu_cores", lambda: 2)  # the same threads a row on every machine
+    monkeypatch.setattr(evaluate, "cpu_cores", lambda: 2)  # one thread a row, on any machine
     out = tmp_path / "jobs"
     argv = ["--world", "hidden-embodiment", "--seeds", "7,8", "--rows", "sft,metavla", "--out", str(out), "--trials",
             "1", "--facts", "1", "--jobs", "2", "--data", str(toy), "--max-steps", "2", "--K", "1", *FAST]
