@@ -394,8 +394,14 @@ class LlamaAttention(nn.Module):
         # softmax(q k^T / sqrt(hs) + causal and padding mask) v; grouped-query attention: each group of nh / nkv
         # query heads shares one key/value head.
         causal = mask is CAUSAL
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=None if causal else mask, is_causal=causal,
-                                           enable_gqa=self.c.kv_heads != self.c.heads)
+        how = dict(attn_mask=None if causal else mask, is_causal=causal, enable_gqa=self.c.kv_heads != self.c.heads)
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            # train.py --cpu-bf16: torch's bf16 attention backward on the CPU is several times slower than its
+            # fp32 one (docs/benchmarks.md), so the attention alone stays in fp32; o_proj casts back
+            with torch.autocast("cpu", enabled=False):
+                y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(), **how)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, **how)
         return self.o_proj(y.transpose(1, 2).reshape(B, T, C))
 
 

@@ -65,6 +65,8 @@ class TrainConfig:
     target_sampling: str = ""  # "tasks" (each task alike) | "frames" (each frame alike); "" = tasks for SFT with
     # auxiliary targets, whose short tasks frames would give a few percent of a batch; frames otherwise
     image_aug: bool = True  # random-resized crop + colour jitter (OpenVLA's LIBERO fine-tunes)
+    # CPU only: the VLA steps under bf16 autocast, as CUDA always trains (weights and AdamW state stay fp32)
+    cpu_bf16: bool = False
     vision_steps: int = 0  # stage 0, toy world only: pre-train the tower on the demos' states (0 = none)
     vision_batch_size: int = 64
     vision_from: str = ""  # stage 0's tower from an earlier run's vision_tower.safetensors instead of training it again
@@ -301,7 +303,7 @@ def refresh_context(model: mv.MetaVLA, bank, plans: dict | None = None, chunk: i
     x_C = torch.cat([model.context_features(batch.images[i:i + chunk], batch.instructions[i:i + chunk],
                                             batch.actions[i:i + chunk], batch.action_mask[i:i + chunk],
                                             None if frame_plans is None else frame_plans[i:i + chunk])
-                     for i in range(0, len(batch.instructions), chunk)])
+                     for i in range(0, len(batch.instructions), chunk)]).float()  # fp32 under a bf16 autocast too
     model.train(was_training)
     W = model.config.mar_y_width
     y_C = torch.zeros(len(x_C), W)

@@ -147,6 +147,9 @@ def flag_help() -> dict:
         "target_sampling": f"{' or '.join(data.TARGET_SAMPLING)} alike in a batch (\"\" = tasks for SFT with "
                            "auxiliary targets, frames otherwise)",
         "image_aug": "random 0.9-area crop and colour jitter during training (OpenVLA's LIBERO fine-tunes)",
+        "cpu_bf16": "on CPU, the VLA's steps and context refreshes under bf16 autocast, as CUDA always trains (its "
+                    "speed: docs/benchmarks.md; the weights and AdamW's state stay fp32): faster where the CPU has "
+                    "bf16 units, e.g. AVX512-BF16 or AMX, slower where it has none",
         "vision_steps": "stage 0 (toy world only): steps pre-training the tower on the demos' states (0 = none)",
         "vision_batch_size": "stage 0's batch size",
         "vision_from": "read stage 0's tower from an earlier run's vision_tower.safetensors (the file, or that run's "
@@ -657,12 +660,15 @@ def train(argv=None) -> dict:
     builds everything (data, banks, model, the toy curriculum, resume); `finish_run` saves and evaluates."""
     r = start_run(argv)
     model, cfg = r.model, r.cfg
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=r.device.type == "cuda")
+    cpu_bf16 = r.device.type == "cpu" and cfg.cpu_bf16
+    autocast = torch.autocast(r.device.type, dtype=torch.bfloat16, enabled=r.device.type == "cuda" or cpu_bf16)
 
     def step(i):
         if r.context_bank is not None and r.context_bank.due(i):
-            # every K steps: new pairs (x_C, y_C), a new memory
-            r.last_draw = refresh_context(model, r.context_bank, r.plans)
+            # every K steps: new pairs (x_C, y_C), a new memory; on the CPU with --cpu-bf16 its forward pass, a
+            # third of a step, runs under the autocast too (the memory itself is kept in fp32)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cpu_bf16):
+                r.last_draw = refresh_context(model, r.context_bank, r.plans)
         batch = r.target_bank.next_batch()
         px = model.preprocess(batch.images, train=cfg.image_aug, generator=r.generator)
         ids, mask, labels = model.tokenize(batch.instructions, batch.actions, batch.action_mask,
@@ -778,6 +784,8 @@ def read_input(argv, rank: int, world: int, local: int, lock: RunLock) -> RunInp
     if args.threads < 0:
         raise TrainError(f"--threads must be 0 (torch's choice) or more, got {args.threads}")
     device = pick_device(args.device, world, local)
+    if cfg.cpu_bf16 and device.type != "cpu":
+        raise TrainError(f"--cpu-bf16: the run is on {device}, which trains under bf16 autocast already; drop the flag")
     vision_from = vision_tower_file(cfg.vision_from) if cfg.vision_from and not resume else None
     if cfg.init and not cfg.init.startswith(loading.HUB_PREFIX):  # a missing --init now, not after the data
         init = loading.resolve_path(cfg.init)

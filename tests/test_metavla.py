@@ -56,6 +56,38 @@ def test_llama_padding_sees_the_same_positions(hf_llama_dir):
     torch.testing.assert_close(both[1, :7], alone[0], atol=1e-5, rtol=0)
 
 
+def test_under_cpu_bf16_autocast_the_llama_attends_in_fp32_and_stays_near_fp32(hf_llama_dir, monkeypatch):
+    """train.py --cpu-bf16: under CPU bf16 autocast the projections run in bf16 and the attention in fp32 (torch's
+    bf16 attention backward is slow on the CPU); logits and gradients stay within bf16's rounding of fp32's, with
+    a padding mask (row 1) and with the causal mask alone (row 0 by itself)."""
+    ours = mv.Llama.from_pretrained(hf_llama_dir[0])
+    ids = torch.randint(3, 160, (2, 12))
+    mask = torch.ones_like(ids)
+    mask[1, 7:] = 0
+    dtypes = []
+    attend = torch.nn.functional.scaled_dot_product_attention
+
+    def spy(q, k, v, **how):
+        dtypes.append((q.dtype, k.dtype, v.dtype, torch.is_autocast_enabled("cpu")))
+        return attend(q, k, v, **how)
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", spy)
+    for batch, attention_mask in ((ids, mask), (ids[:1], None)):
+        results = []
+        for bf16 in (False, True):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                logits = ours(batch, attention_mask=attention_mask)
+            logits.float().logsumexp(-1).sum().backward()
+            results.append((logits.float(), {n: p.grad.clone() for n, p in ours.named_parameters()}))
+            ours.zero_grad(set_to_none=True)
+        (fp32, fp32_grads), (bf16, bf16_grads) = results
+        assert not torch.equal(bf16, fp32)  # the products did run in bf16
+        assert (bf16 - fp32).abs().max() < 0.02 * fp32.abs().max()
+        for n, g in fp32_grads.items():
+            assert (bf16_grads[n] - g).norm() < 0.05 * g.norm(), n
+    layers = ours.config.layers
+    assert len(dtypes) == 4 * layers and all(d[:3] == (torch.float32,) * 3 and not d[3] for d in dtypes)
+
+
 def test_kv_cache_greedy_equals_recomputation(hf_llama_dir):
     ours = mv.Llama.from_pretrained(hf_llama_dir[0]).eval()
     prompt = torch.randint(0, 160, (2, 9))

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 
+import backbone
 import data
 import evaluate
 import loading
@@ -494,6 +495,35 @@ def test_a_short_tiny_run_learns(toy, tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["imitation_loss"] < rows[0]["imitation_loss"] - 1.0
     assert rows[-1]["action_accuracy"] > rows[0]["action_accuracy"]
+
+
+def test_cpu_bf16_trains_under_autocast_and_keeps_its_weights_and_memory_in_fp32(toy, tmp_path, monkeypatch):
+    """--cpu-bf16: every step and every context refresh runs under CPU bf16 autocast (seen from inside the Llama's
+    attention), the run still learns, and the checkpoint's weights and memory are fp32; without the flag nothing
+    runs under autocast, and on a CUDA device the flag is refused before anything loads."""
+    seen = []  # per call of a Llama attention layer: whether CPU autocast was on
+    forward = backbone.LlamaAttention.forward
+
+    def spy(self, *args):
+        seen.append(torch.is_autocast_enabled("cpu"))
+        return forward(self, *args)
+    monkeypatch.setattr(backbone.LlamaAttention, "forward", spy)
+    steps, layers = 60, mv.MetaVLAConfig.tiny().llm.layers
+    ckpt = run(toy, tmp_path / "bf16", "--max-steps", str(steps), "--batch-size", "16", "--log-every", "10",
+               "--cpu-bf16")
+    # each step's targets, and a refresh every K = 2 steps, through every layer; then the memory the checkpoint
+    # keeps, encoded again without autocast, as evaluation reads it
+    assert sum(seen) == (steps + steps // 2) * layers and not any(seen[sum(seen):])
+    rows = [json.loads(line) for line in (tmp_path / "bf16" / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["imitation_loss"] < rows[0]["imitation_loss"] - 1.0
+    assert {t.dtype for t in weights(ckpt).values() if t.is_floating_point()} == {torch.float32}
+    assert mv.MetaVLA.from_pretrained(ckpt).context[0].dtype == torch.float32
+    seen.clear()
+    run(toy, tmp_path / "fp32", "--max-steps", "1")
+    assert seen and not any(seen)
+    monkeypatch.setattr(train, "pick_device", lambda *args: torch.device("cuda"))
+    with pytest.raises(train.TrainError, match="--cpu-bf16: the run is on cuda, which trains under bf16 autocast"):
+        train.train(FAST + ["--data", str(toy), "--out", str(tmp_path / "cuda"), "--cpu-bf16"])
 
 
 def test_cooldown_takes_the_lr_linearly_to_zero_over_the_last_steps(toy, tmp_path):
