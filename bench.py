@@ -24,7 +24,8 @@ Sections (one function each, in this order):
   load_peak_rss_ratio      peak resident memory of MetaVLA.from_pretrained (sharded bf16) / size on disk
   rollout_cost             policy against simulator time per step (toy world, LIBERO) and evaluate.py's
                            worker scaling from 1 to 2 processes
-  train_throughput         samples/s of a tiny training step (train.py's recipe), and of train.py itself
+  train_throughput         samples/s of a tiny training step (train.py's recipe), of the same step under CPU bf16
+                           autocast (--cpu-bf16) against fp32, and of train.py itself
   gpu_7b                   (CUDA only) a 7B-shaped MetaVLA in bf16: prefill, per-action latency, actions/s,
                            MAR overhead, peak memory, decode time against the memory-bandwidth limit
 
@@ -38,6 +39,7 @@ References: the MetaVLA paper, "Efficiency Discussion" and appendix "Experiment 
 from __future__ import annotations
 
 import argparse
+import copy
 import ctypes
 import datetime
 import gc
@@ -682,9 +684,10 @@ def rollout_cost(sizes: Sizes, hw: dict) -> list:
 # train_throughput: the tiny training step, and train.py --tiny itself
 
 
-def train_step_fn(model: mv.MetaVLA, batch: int, seed: int = 0):
+def train_step_fn(model: mv.MetaVLA, batch: int, seed: int = 0, bf16: bool = False):
     """One step of train.py's loop on a fixed batch: preprocess (with augmentation), tokenize, forward (the LM
-    head at labelled positions), backward, fused AdamW."""
+    head at labelled positions), backward, fused AdamW; `bf16`: the forward under CPU bf16 autocast, as
+    train.py --cpu-bf16 runs it."""
     rng = np.random.default_rng(seed)
     images = random_images(batch, model.config.image_size, seed)
     instructions = [INSTRUCTION] * batch
@@ -697,7 +700,9 @@ def train_step_fn(model: mv.MetaVLA, batch: int, seed: int = 0):
     def step():
         px = model.preprocess(images, train=True, generator=generator)
         ids, mask, labels = model.tokenize(instructions, actions)
-        model(px, ids, mask, labels, all_logits=False).loss.backward()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = model(px, ids, mask, labels, all_logits=False).loss
+        loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
     return step
@@ -741,7 +746,27 @@ def train_throughput(sizes: Sizes, hw: dict) -> list:
     return [row("train_throughput/tiny step", B / o, B / b, "samples/s", r, "MetaVLA / SFT (samples/s)",
                 hw["cpu"], None, f"ours = recipe metavla ({Nc} context pairs re-encoded per step), baseline = sft; "
                 f"batch {B}, 64 px, preprocess + tokenize + fwd + bwd + AdamW"),
+            cpu_bf16_step(metavla_model, B, sizes, hw["cpu"]),
             train_py_throughput(sizes, hw)]
+
+
+def cpu_bf16_step(model: mv.MetaVLA, B: int, sizes: Sizes, hw: str) -> dict:
+    """train.py --cpu-bf16 against fp32: the same MetaVLA step (two copies of one model's weights) with its
+    forward under CPU bf16 autocast, against it in fp32, in turn. Where the CPU has no bf16 units, bf16 is emulated
+    and slower."""
+    bf16_model = copy.deepcopy(model)
+    o, b, r = paired(train_step_fn(bf16_model, B, bf16=True), train_step_fn(model, B), sizes.train_rounds)
+    return row("train_throughput/tiny step, --cpu-bf16", B / o, B / b, "samples/s", r, "bf16 autocast / fp32 "
+               "(samples/s)", hw, None, f"recipe metavla, batch {B}; CPU bf16 units: {cpu_bf16_units()}")
+
+
+def cpu_bf16_units() -> str:
+    """The CPU's bf16 instruction sets as Linux's /proc/cpuinfo names them ("none" where it lists neither)."""
+    try:
+        flags = set(re.search(r"^flags\s*:(.*)$", Path("/proc/cpuinfo").read_text(), re.M).group(1).split())
+    except (OSError, AttributeError):
+        return "unknown (no /proc/cpuinfo)"
+    return ", ".join(sorted(flags & {"avx512_bf16", "amx_bf16"})) or "none"
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -123,3 +123,25 @@ def test_gpu_latency_rows_dry_run_on_cpu():
     for r in rows:
         assert math.isfinite(r["ours"]) and r["ours"] > 0, r
         assert r["ratio"] is None or (math.isfinite(r["ratio"]) and r["ratio"] > 0), r
+
+
+def test_cpu_bf16_row_times_two_copies_of_one_model_and_names_the_cpus_bf16_units():
+    """The --cpu-bf16 row on a small batch: both sides ran (finite, positive samples/s, a ratio per round), the
+    fp32 side's model is the one given, and the note says which bf16 units the CPU has (or "none")."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(bench.THREADS)
+    try:
+        torch.manual_seed(0)
+        model = bench.mv.MetaVLA(bench.mv.MetaVLAConfig.tiny(mar=True))
+        model.set_context(*bench.random_context(model, 2, 4))
+        before = {n: p.clone() for n, p in model.named_parameters()}
+        r = bench.cpu_bf16_step(model, 2, bench.QUICK, "cpu")
+    finally:
+        torch.set_num_threads(threads)
+    assert r["name"] == "train_throughput/tiny step, --cpu-bf16" and set(r) == ROW_KEYS
+    assert math.isfinite(r["ours"]) and r["ours"] > 0 and math.isfinite(r["baseline"]) and r["baseline"] > 0
+    assert r["ratio_iqr"][0] <= r["ratio"] <= r["ratio_iqr"][1]
+    assert any(not torch.equal(p, before[n]) for n, p in model.named_parameters())  # the fp32 side trained it
+    assert r["note"].endswith(bench.cpu_bf16_units()) and bench.cpu_bf16_units()
