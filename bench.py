@@ -140,13 +140,25 @@ QUICK = Sizes(quick=True, llama_rounds=3, tiny_train_shape=(4, 64), tiny_prefill
 # Helpers: hardware, timing, rows
 
 
-def cpu_name() -> str:
+def cpuinfo(field: str) -> str | None:
+    """The first value of `field` in Linux's /proc/cpuinfo ("model name", "flags"); None where there is none."""
     try:
-        text = Path("/proc/cpuinfo").read_text()
-        m = re.search(r"^model name\s*:\s*(.+)$", text, re.M)
-        return m.group(1).strip() if m else platform.processor() or "unknown CPU"
+        m = re.search(rf"^{field}\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.M)
     except OSError:
-        return platform.processor() or "unknown CPU"
+        return None
+    return m.group(1).strip() if m else None
+
+
+def cpu_name() -> str:
+    return cpuinfo("model name") or platform.processor() or "unknown CPU"
+
+
+def cpu_bf16_units() -> str:
+    """The CPU's bf16 instruction sets as /proc/cpuinfo names them ("none" where it lists neither)."""
+    flags = cpuinfo("flags")
+    if flags is None:
+        return "unknown (no /proc/cpuinfo)"
+    return ", ".join(sorted(set(flags.split()) & {"avx512_bf16", "amx_bf16"})) or "none"
 
 
 def keep_freed_memory() -> bool:
@@ -758,15 +770,6 @@ def cpu_bf16_step(model: mv.MetaVLA, B: int, sizes: Sizes, hw: str) -> dict:
     o, b, r = paired(train_step_fn(bf16_model, B, bf16=True), train_step_fn(model, B), sizes.train_rounds)
     return row("train_throughput/tiny step, --cpu-bf16", B / o, B / b, "samples/s", r, "bf16 autocast / fp32 "
                "(samples/s)", hw, None, f"recipe metavla, batch {B}; CPU bf16 units: {cpu_bf16_units()}")
-
-
-def cpu_bf16_units() -> str:
-    """The CPU's bf16 instruction sets as Linux's /proc/cpuinfo names them ("none" where it lists neither)."""
-    try:
-        flags = set(re.search(r"^flags\s*:(.*)$", Path("/proc/cpuinfo").read_text(), re.M).group(1).split())
-    except (OSError, AttributeError):
-        return "unknown (no /proc/cpuinfo)"
-    return ", ".join(sorted(flags & {"avx512_bf16", "amx_bf16"})) or "none"
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -665,8 +665,8 @@ def train(argv=None) -> dict:
 
     def step(i):
         if r.context_bank is not None and r.context_bank.due(i):
-            # every K steps: new pairs (x_C, y_C), a new memory; on the CPU with --cpu-bf16 its forward pass, a
-            # third of a step, runs under the autocast too (the memory itself is kept in fp32)
+            # every K steps: new pairs (x_C, y_C), a new memory; on the CPU with --cpu-bf16 their forward pass runs
+            # under the autocast too (the memory itself is kept in fp32)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cpu_bf16):
                 r.last_draw = refresh_context(model, r.context_bank, r.plans)
         batch = r.target_bank.next_batch()
