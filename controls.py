@@ -326,6 +326,7 @@ def run_table(args, train_flags) -> list:
     results_path = out / "results.jsonl"
     done = table1.read_results(results_path)
     out.mkdir(parents=True, exist_ok=True)
+    table1.write_train_flags(out, train_flags)
     if args.jobs > 1:
         return run_side_by_side(args, train_flags, done)
     for seed in args.seeds:
@@ -340,7 +341,7 @@ def run_table(args, train_flags) -> list:
                 done[(name, seed)] = {"row": name, "recipe": summary["recipe"], "seed": seed, "world": args.world,
                                       "steps": summary["steps"], "train_seconds": summary["seconds"],
                                       "checkpoint": summary["checkpoint"], "vision_from": summary.get("vision_from"),
-                                      "wall_seconds": round(time.time() - t0, 1)}
+                                      "train_flags": train_flags, "wall_seconds": round(time.time() - t0, 1)}
                 save_line(results_path, done[(name, seed)])
             tower = tower or (trained_tower if trained_tower.exists() else None)
             line = done[(name, seed)]

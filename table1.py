@@ -64,6 +64,7 @@ ABLATIONS = {"mar-off": ["--mar", "off"], "context-shuffled": ["--context", "shu
 SUITES = toy_world.TOY_SUITES
 SAVE_EVERY = 500  # an interrupted run loses at most this many steps
 SEEDS = "7,8,9"
+TRAIN_FLAGS = "train_flags.json"  # in OUT: the train.py flags every run of the table was given
 
 
 class TableError(ValueError):
@@ -113,6 +114,38 @@ def check_table_flags(args, rows: dict, train_flags: list, fixed: set, argv_of) 
                              "--help)") from None
         except train.TrainError as e:
             raise TableError(f"row {name}: {e}") from None
+    check_train_flags(args.out, train_flags)
+
+
+def train_settings(train_flags: list):
+    """What train.py flags set (the config and the model's overrides): flags in another order, or written
+    --flag=value, set the same."""
+    _, config, overrides = train.parse_args(["--tiny", *train_flags])
+    return config, overrides
+
+
+def check_train_flags(out: Path, train_flags: list) -> None:
+    """Every run of a table takes the train.py flags of the table's first call (OUT/TRAIN_FLAGS): a later call
+    with others would put rows trained two ways into one table, and a cut-off run resumes with the flags it
+    started with, whatever the call gives."""
+    path = Path(out) / TRAIN_FLAGS
+    if not path.exists():
+        return
+    given = loading.read_json(path, TableError)
+    before = given.get("train_flags") if isinstance(given, dict) else None
+    if not isinstance(before, list) or not all(isinstance(f, str) for f in before):
+        raise TableError(f"{path}: expected {{\"train_flags\": [the train.py flags, as strings]}}")
+    if before != train_flags and train_settings(before) != train_settings(train_flags):
+        was, now = " ".join(before) or "none", " ".join(train_flags) or "none"
+        raise TableError(f"{path}: the runs in {out} were given the train.py flags {was}, this call gives {now}; "
+                         "give the same flags, or another --out")
+
+
+def write_train_flags(out: Path, train_flags: list) -> None:
+    """OUT/TRAIN_FLAGS, once check_train_flags has passed (a table from before the file existed gets it now)."""
+    tmp = Path(out) / f".{TRAIN_FLAGS}.tmp"
+    tmp.write_text(json.dumps({"train_flags": train_flags}) + "\n")
+    tmp.replace(Path(out) / TRAIN_FLAGS)
 
 
 def run_dir(out: Path, name: str, seed: int) -> Path:
@@ -208,6 +241,7 @@ def run_table(args, train_flags) -> list:
     results_path = out / "results.jsonl"
     done = read_results(results_path)
     out.mkdir(parents=True, exist_ok=True)
+    write_train_flags(out, train_flags)
     total = len(args.rows) * len(args.seeds)
     for seed in args.seeds:
         tower = seed_tower(out, seed)  # None: the seed's first row trains stage 0, the others read its tower
@@ -227,8 +261,8 @@ def run_table(args, train_flags) -> list:
             tower = tower or (trained_tower if trained_tower.exists() else None)
             line = {"row": name, "recipe": summary["recipe"], "aux": summary["aux"], "seed": seed,
                     "steps": summary["steps"], "train_seconds": summary["seconds"], "checkpoint": summary["checkpoint"],
-                    "vision_from": summary.get("vision_from"), "success_rate": summary.get("success_rate"),
-                    "per_suite": summary.get("per_suite")}
+                    "vision_from": summary.get("vision_from"), "train_flags": train_flags,
+                    "success_rate": summary.get("success_rate"), "per_suite": summary.get("per_suite")}
             if name in CURVE_ROWS:
                 line["curve"] = loading.read_jsonl(where / train.CURVE, TableError)
             add_ablations(line, where)

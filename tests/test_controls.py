@@ -188,6 +188,10 @@ def test_a_reduced_table_of_each_world_runs_end_to_end(world, toy, tmp_path, cap
     capsys.readouterr()
     assert controls.main(argv) == 0  # resumed: nothing to train or evaluate again
     assert "controls:" not in capsys.readouterr().err
+    # the lines hold the train.py flags their runs were given, and another call into OUT gives the same
+    assert all(r["train_flags"] == argv[argv.index("--data"):] for r in lines)
+    assert controls.main([*argv, "--cpu-bf16"]) == 2
+    assert capsys.readouterr().err.strip().endswith("--cpu-bf16; give the same flags, or another --out")
 
 
 def test_rows_side_by_side_wait_for_their_seeds_tower_and_write_one_table(toy, tmp_path, capsys, monkeypatch):
