@@ -631,6 +631,13 @@ def worker_scaling(sizes: Sizes, hw: dict) -> list:
     run does the same work) on toy_spatial's 10 tasks: 2 workers against 1 worker, the latter both with
     evaluate.py's defaults (torch's own thread count) and pinned to one thread, which separates process
     scaling from thread contention (--quick: pinned only). Wall time of the whole command, start included."""
+    import evaluate
+
+    default_name = "rollout_cost/evaluate.py 1 -> 2 workers"
+    if evaluate.cpu_cores() < 2:  # evaluate.py refuses more workers than cores
+        why = "one CPU core: two workers would share it"
+        return [skipped(default_name, why, hw["cpu-wall"]), skipped(f"{default_name}, 1 thread each", why,
+                                                                      hw["cpu-wall"])]
     policy = tiny_policy(stats_key=TOY_SUITE)
     sides = {"1": (1, None), "1 pinned": (1, ONE_THREAD), "2": (2, None)}  # evaluate.py gives 2 workers 1 thread each
     if sizes.quick:
@@ -653,7 +660,6 @@ def worker_scaling(sizes: Sizes, hw: dict) -> list:
     median = {k: statistics.median(v) for k, v in walls.items()}
     work = (f"{TOY_SUITE}, {10 * sizes.eval_trials} episodes x {sizes.eval_max_steps} steps, tiny policy, "
             f"wall includes process start")
-    default_name = "rollout_cost/evaluate.py 1 -> 2 workers"
     return [row(default_name, median["2"], median["1"], "s",
                 [a / b for a, b in zip(walls["1"], walls["2"])], "1 worker / 2 workers (wall)",
                 hw["cpu-wall"], None, f"evaluate.py's thread defaults (1 worker: torch's default threads); {work}")

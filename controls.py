@@ -107,8 +107,13 @@ def parse_args(argv=None):
     fixed = {"--recipe", "--world", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
              "--mar-reading", "--mar-attentive", "--no-mar-attentive", "--eval-trials"}
     table1.check_table_flags(args, ROWS, train_flags, fixed,
-                             lambda name, seed, out: run_argv(args, name, seed, out, train_flags))
+                             lambda name, seed, out: run_argv(args, name, seed, out, train_flags),
+                             evaluation_flags(args))
     return args, train_flags
+
+
+def evaluation_flags(args) -> dict:
+    return {"--trials": args.trials, "--facts": args.facts}
 
 
 def run_argv(args, name: str, seed: int, out: Path, train_flags, vision_from: Path | None = None) -> list:
@@ -326,7 +331,7 @@ def run_table(args, train_flags) -> list:
     results_path = out / "results.jsonl"
     done = table1.read_results(results_path)
     out.mkdir(parents=True, exist_ok=True)
-    table1.write_train_flags(out, train_flags)
+    table1.write_flags_of_out(out, train_flags, evaluation_flags(args))
     if args.jobs > 1:
         return run_side_by_side(args, train_flags, done)
     for seed in args.seeds:

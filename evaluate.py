@@ -897,6 +897,9 @@ def evaluate(argv=None) -> dict:
             raise EvalError(f"--{flag.replace('_', '-')}: must be at least 1, got {getattr(args, flag)}")
     if args.max_steps is not None and args.max_steps < 1:
         raise EvalError(f"--max-steps: must be at least 1, got {args.max_steps}")
+    if args.workers > cpu_cores():  # each worker steps its simulators and its model on its share of the cores
+        raise EvalError(f"--workers {args.workers}: more workers than the {cpu_cores()} CPU cores this process may "
+                        f"use, which would share cores and run many times slower; give at most --workers {cpu_cores()}")
     if args.results is not None:
         check_results_path(Path(args.results))
     suites = parse_suites(args.suite)

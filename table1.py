@@ -64,11 +64,15 @@ ABLATIONS = {"mar-off": ["--mar", "off"], "context-shuffled": ["--context", "shu
 SUITES = toy_world.TOY_SUITES
 SAVE_EVERY = 500  # an interrupted run loses at most this many steps
 SEEDS = "7,8,9"
-TRAIN_FLAGS = "train_flags.json"  # in OUT: the train.py flags every run of the table was given
+TABLE_FLAGS = "table_flags.json"  # in OUT: the train.py flags every run of the table was given, and its evaluations' 
 
 
 class TableError(ValueError):
     """A bad flag; printed as one line."""
+
+
+def evaluation_flags(args) -> dict:
+    return {"--curve-points": args.curve_points, "--curve-trials": args.curve_trials}
 
 
 def parse_args(argv=None):
@@ -88,13 +92,14 @@ def parse_args(argv=None):
     fixed = {"--recipe", "--aux", "--aux-data", "--seed", "--out", "--resume", "--overwrite", "--vision-from", "--json",
              "--mar-reading", "--eval-every", "--curve-trials"}
     check_table_flags(args, ROWS, train_flags, fixed,
-                      lambda name, seed, out: run_argv(args, name, seed, out, train_flags))
+                      lambda name, seed, out: run_argv(args, name, seed, out, train_flags), evaluation_flags(args))
     return args, train_flags
 
 
-def check_table_flags(args, rows: dict, train_flags: list, fixed: set, argv_of) -> None:
-    """A table command's --seeds and --rows, parsed in place, and train.py's own checks of every run's flags
-    (`argv_of(row, seed, out)`), before the first run starts; flags in `fixed` are the table's to set."""
+def check_table_flags(args, rows: dict, train_flags: list, fixed: set, argv_of, evaluation: dict) -> None:
+    """A table command's --seeds and --rows, parsed in place, train.py's own checks of every run's flags
+    (`argv_of(row, seed, out)`), and those flags and the `evaluation` ones against the table's in OUT, before the
+    first run starts; flags in `fixed` are the table's to set."""
     try:
         args.seeds = [int(s) for s in args.seeds.split(",")]
     except ValueError:
@@ -114,38 +119,48 @@ def check_table_flags(args, rows: dict, train_flags: list, fixed: set, argv_of) 
                              "--help)") from None
         except train.TrainError as e:
             raise TableError(f"row {name}: {e}") from None
-    check_train_flags(args.out, train_flags)
+    check_flags_of_out(args.out, train_flags, evaluation)
 
 
 def train_settings(train_flags: list):
     """What train.py flags set (the config and the model's overrides): flags in another order, or written
-    --flag=value, set the same."""
-    _, config, overrides = train.parse_args(["--tiny", *train_flags])
+    --flag=value, set the same; flags train.py no longer takes set nothing it can compare."""
+    try:
+        _, config, overrides = train.parse_args(["--tiny", *train_flags])
+    except (SystemExit, train.TrainError):
+        return None
     return config, overrides
 
 
-def check_train_flags(out: Path, train_flags: list) -> None:
-    """Every run of a table takes the train.py flags of the table's first call (OUT/TRAIN_FLAGS): a later call
-    with others would put rows trained two ways into one table, and a cut-off run resumes with the flags it
-    started with, whatever the call gives."""
-    path = Path(out) / TRAIN_FLAGS
+def check_flags_of_out(out: Path, train_flags: list, evaluation: dict) -> None:
+    """Every run of a table takes the train.py flags of the table's first call, and every evaluation its
+    `evaluation` flags ({flag: value}), both in OUT/TABLE_FLAGS: a later call with others would put rows made
+    two ways into one table (and a cut-off run resumes with the flags it started with, whatever the call gives)."""
+    path = Path(out) / TABLE_FLAGS
     if not path.exists():
         return
     given = loading.read_json(path, TableError)
     before = given.get("train_flags") if isinstance(given, dict) else None
-    if not isinstance(before, list) or not all(isinstance(f, str) for f in before):
-        raise TableError(f"{path}: expected {{\"train_flags\": [the train.py flags, as strings]}}")
-    if before != train_flags and train_settings(before) != train_settings(train_flags):
+    if (not isinstance(before, list) or not all(isinstance(f, str) for f in before)
+            or not isinstance(given.get("evaluation"), dict)):
+        raise TableError(f"{path}: expected {{\"train_flags\": [strings], \"evaluation\": {{flag: value}}}}")
+    if before != train_flags and (train_settings(before) is None
+                                  or train_settings(before) != train_settings(train_flags)):
         was, now = " ".join(before) or "none", " ".join(train_flags) or "none"
         raise TableError(f"{path}: the runs in {out} were given the train.py flags {was}, this call gives {now}; "
                          "give the same flags, or another --out")
+    changed = [f for f, v in evaluation.items() if given["evaluation"].get(f, v) != v]
+    if changed:
+        f = changed[0]
+        raise TableError(f"{path}: the table in {out} was evaluated with {f} {given['evaluation'][f]}, this call "
+                         f"gives {f} {evaluation[f]}; give the same, or another --out")
 
 
-def write_train_flags(out: Path, train_flags: list) -> None:
-    """OUT/TRAIN_FLAGS, once check_train_flags has passed (a table from before the file existed gets it now)."""
-    tmp = Path(out) / f".{TRAIN_FLAGS}.tmp"
-    tmp.write_text(json.dumps({"train_flags": train_flags}) + "\n")
-    tmp.replace(Path(out) / TRAIN_FLAGS)
+def write_flags_of_out(out: Path, train_flags: list, evaluation: dict) -> None:
+    """OUT/TABLE_FLAGS, once check_flags_of_out has passed (a table from before the file existed gets it now)."""
+    tmp = Path(out) / f".{TABLE_FLAGS}.tmp"
+    tmp.write_text(json.dumps({"train_flags": train_flags, "evaluation": evaluation}) + "\n")
+    tmp.replace(Path(out) / TABLE_FLAGS)
 
 
 def run_dir(out: Path, name: str, seed: int) -> Path:
@@ -241,7 +256,7 @@ def run_table(args, train_flags) -> list:
     results_path = out / "results.jsonl"
     done = read_results(results_path)
     out.mkdir(parents=True, exist_ok=True)
-    write_train_flags(out, train_flags)
+    write_flags_of_out(out, train_flags, evaluation_flags(args))
     total = len(args.rows) * len(args.seeds)
     for seed in args.seeds:
         tower = seed_tower(out, seed)  # None: the seed's first row trains stage 0, the others read its tower

@@ -979,7 +979,7 @@ def closed_loop(ckpt: Path, suites: list, trials: int, device, results: Path, fl
     # On CPU, one worker process per thread the run had (at most one per suite), each with its share of the cores
     # (evaluate.py): decoding a batch of 50 one token at a time is mostly per-op overhead, which a second thread
     # does not share but a second process does (docs/tiny_run.md).
-    workers = 1 if torch.device(device).type != "cpu" else min(len(toy), torch.get_num_threads())
+    workers = 1 if torch.device(device).type != "cpu" else min(len(toy), torch.get_num_threads(), evaluate.cpu_cores())
     result = evaluate.evaluate(["--checkpoint", str(ckpt), "--suite", ",".join(toy), "--trials", str(trials),
                                 "--envs-per-worker", str(batch), "--workers", str(workers),
                                 "--results", str(results), "--device", str(device), *flags])

@@ -192,6 +192,9 @@ def test_a_reduced_table_of_each_world_runs_end_to_end(world, toy, tmp_path, cap
     assert all(r["train_flags"] == argv[argv.index("--data"):] for r in lines)
     assert controls.main([*argv, "--cpu-bf16"]) == 2
     assert capsys.readouterr().err.strip().endswith("--cpu-bf16; give the same flags, or another --out")
+    assert controls.main([*argv, "--trials", "2"]) == 2
+    assert capsys.readouterr().err.strip().endswith("evaluated with --trials 1, this call gives --trials 2; give the "
+                                                    "same, or another --out")
 
 
 def test_rows_side_by_side_wait_for_their_seeds_tower_and_write_one_table(toy, tmp_path, capsys, monkeypatch):

@@ -283,7 +283,17 @@ def test_wrong_instruction_gives_another_tasks_instruction(tmp_path, capsys):
         assert r["wrong_instruction"] and r["instruction"] != bench.get_task(r["task"]).language
 
 
-def test_spawned_workers(tmp_path, capsys):
+def test_more_workers_than_cores_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(evaluate, "cpu_cores", lambda: 2)
+    rc, _, err, _ = run_cli(["--policy", "expert", "--suite", "toy_object", "--workers", 3, "--results",
+                             tmp_path / "r.jsonl"], capsys)
+    assert rc == 2 and err == ("evaluate.py: error: --workers 3: more workers than the 2 CPU cores this process may "
+                               "use, which would share cores and run many times slower; give at most --workers 2\n")
+    assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_spawned_workers(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(evaluate, "cpu_cores", lambda: 2)  # two workers on any machine
     rc, _, err, summary = run_cli(["--policy", "expert", "--suite", "toy_object", "--tasks", "0,1,2", "--trials", 2,
                                    "--workers", 2, "--envs-per-worker", 2, "--results", tmp_path / "r.jsonl",
                                    "--json"], capsys)

@@ -48,10 +48,11 @@ def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, cap
     assert attention["uniform"]["auxiliary"] == 0  # no auxiliary tasks in this row
     assert {f["suite"] for f in attention["picture"]} == set(table1.SUITES)
     assert "| metavla | trained |" in table and (out / "attention.png").stat().st_size > 0
-    # each line, and OUT/train_flags.json, hold the train.py flags the runs were given
+    # each line, and OUT/table_flags.json, hold the train.py flags the runs were given
     train_flags = ["--data", str(toy), *FAST]
     assert all(r["train_flags"] == train_flags for r in lines)
-    assert json.loads((out / table1.TRAIN_FLAGS).read_text()) == {"train_flags": train_flags}
+    assert json.loads((out / table1.TABLE_FLAGS).read_text()) == {
+        "train_flags": train_flags, "evaluation": {"--curve-points": 2, "--curve-trials": 1}}
     capsys.readouterr()
 
     def no_training(*args, **kwargs):
@@ -59,12 +60,16 @@ def test_a_reduced_table_runs_end_to_end_and_is_not_run_twice(toy, tmp_path, cap
     monkeypatch.setattr(subprocess, "run", no_training)
     assert table1.main(argv) == 0  # every run is in results.jsonl: only the table is written again
     assert (out / "results.jsonl").read_text().count("\n") == 2
-    # other train.py flags into the same --out: refused before anything runs or is written
+    # other train.py flags, or other curve evaluations, into the same --out: refused before anything runs
     before = (out / "results.jsonl").read_text()
     assert table1.main([*argv[:-1], "3"]) == 2  # --max-steps 3
     err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert err.startswith(f"table1.py: error: {out / table1.TRAIN_FLAGS}: the runs in {out} were given")
+    assert err.startswith(f"table1.py: error: {out / table1.TABLE_FLAGS}: the runs in {out} were given")
     assert err.endswith("--max-steps 3; give the same flags, or another --out")
+    assert table1.main([*argv, "--curve-trials", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.endswith(f"the table in {out} was evaluated with --curve-trials 1, this call gives --curve-trials 3; "
+                        "give the same, or another --out")
     assert (out / "results.jsonl").read_text() == before
     # an ablation a line lacks (cut off, or added since) is evaluated on the next call, without training
     meta["ablations"].pop("context-redraw")
@@ -107,22 +112,29 @@ def test_an_interrupted_run_resumes_and_one_killed_before_its_first_save_starts_
                     ["--tiny", "--out", str(new), "--json"]]
 
 
-def test_a_table_takes_one_set_of_train_flags_in_any_order_or_spelling(tmp_path):
-    table1.check_train_flags(tmp_path, ["--lr", "1e-3"])  # no runs yet: anything goes
-    table1.write_train_flags(tmp_path, ["--max-steps", "300", "--b-C", "8"])
-    table1.check_train_flags(tmp_path, ["--max-steps", "300", "--b-C", "8"])
-    table1.check_train_flags(tmp_path, ["--b-C=8", "--max-steps", "300"])  # the same settings
+def test_a_table_takes_one_set_of_flags_in_any_order_or_spelling(tmp_path):
+    evaluation = {"--trials": 5}
+    table1.check_flags_of_out(tmp_path, ["--lr", "1e-3"], {"--trials": 2})  # no runs yet: anything goes
+    table1.write_flags_of_out(tmp_path, ["--max-steps", "300", "--b-C", "8"], evaluation)
+    table1.check_flags_of_out(tmp_path, ["--max-steps", "300", "--b-C", "8"], evaluation)
+    table1.check_flags_of_out(tmp_path, ["--b-C=8", "--max-steps", "300"], evaluation)  # the same settings
     with pytest.raises(table1.TableError, match=r"given the train.py flags --max-steps 300 --b-C 8, this call "
                                                 r"gives --max-steps 300; give the same"):
-        table1.check_train_flags(tmp_path, ["--max-steps", "300"])
+        table1.check_flags_of_out(tmp_path, ["--max-steps", "300"], evaluation)
     with pytest.raises(table1.TableError, match="this call gives none"):
-        table1.check_train_flags(tmp_path, [])
-    (tmp_path / table1.TRAIN_FLAGS).write_text('{"train_flags": "--lr 1e-3"}')
-    with pytest.raises(table1.TableError, match=r"train_flags.json: expected \{"):
-        table1.check_train_flags(tmp_path, [])
-    (tmp_path / table1.TRAIN_FLAGS).write_text('{"train_flags": [')
-    with pytest.raises(table1.TableError, match="train_flags.json: not valid JSON"):
-        table1.check_train_flags(tmp_path, [])
+        table1.check_flags_of_out(tmp_path, [], evaluation)
+    with pytest.raises(table1.TableError, match="evaluated with --trials 5, this call gives --trials 2"):
+        table1.check_flags_of_out(tmp_path, ["--max-steps", "300", "--b-C", "8"], {"--trials": 2})
+    table1.write_flags_of_out(tmp_path, ["--no-such-flag"], evaluation)  # a flag train.py no longer takes
+    with pytest.raises(table1.TableError, match="given the train.py flags --no-such-flag, this call gives none"):
+        table1.check_flags_of_out(tmp_path, [], evaluation)
+    for broken in ('{"train_flags": "--lr 1e-3", "evaluation": {}}', '{"train_flags": []}', '[]'):
+        (tmp_path / table1.TABLE_FLAGS).write_text(broken)
+        with pytest.raises(table1.TableError, match=r"table_flags.json: expected \{"):
+            table1.check_flags_of_out(tmp_path, [], evaluation)
+    (tmp_path / table1.TABLE_FLAGS).write_text('{"train_flags": [')
+    with pytest.raises(table1.TableError, match="table_flags.json: not valid JSON"):
+        table1.check_flags_of_out(tmp_path, [], evaluation)
 
 
 @pytest.mark.parametrize("flags,message", [
