@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -64,7 +65,7 @@ ABLATIONS = {"mar-off": ["--mar", "off"], "context-shuffled": ["--context", "shu
 SUITES = toy_world.TOY_SUITES
 SAVE_EVERY = 500  # an interrupted run loses at most this many steps
 SEEDS = "7,8,9"
-TABLE_FLAGS = "table_flags.json"  # in OUT: the train.py flags every run of the table was given, and its evaluations' 
+TABLE_FLAGS = "table_flags.json"  # in OUT: the train.py flags every run of the table was given, its evaluation flags
 
 
 class TableError(ValueError):
@@ -157,10 +158,13 @@ def check_flags_of_out(out: Path, train_flags: list, evaluation: dict) -> None:
 
 
 def write_flags_of_out(out: Path, train_flags: list, evaluation: dict) -> None:
-    """OUT/TABLE_FLAGS, once check_flags_of_out has passed (a table from before the file existed gets it now)."""
-    tmp = Path(out) / f".{TABLE_FLAGS}.tmp"
-    tmp.write_text(json.dumps({"train_flags": train_flags, "evaluation": evaluation}) + "\n")
-    tmp.replace(Path(out) / TABLE_FLAGS)
+    """OUT/TABLE_FLAGS, once check_flags_of_out has passed (a table from before the file existed gets it now).
+    Rows run side by side (controls.py --jobs) find it written already."""
+    path, text = Path(out) / TABLE_FLAGS, json.dumps({"train_flags": train_flags, "evaluation": evaluation}) + "\n"
+    if not path.exists() or path.read_text() != text:
+        tmp = Path(out) / f".{TABLE_FLAGS}.{os.getpid()}.tmp"
+        tmp.write_text(text)
+        tmp.replace(path)
 
 
 def run_dir(out: Path, name: str, seed: int) -> Path:
