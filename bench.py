@@ -634,10 +634,10 @@ def worker_scaling(sizes: Sizes, hw: dict) -> list:
     import evaluate
 
     default_name = "rollout_cost/evaluate.py 1 -> 2 workers"
+    pinned_name = f"{default_name}, 1 thread each"
     if evaluate.cpu_cores() < 2:  # evaluate.py refuses more workers than cores
         why = "one CPU core: two workers would share it"
-        return [skipped(default_name, why, hw["cpu-wall"]), skipped(f"{default_name}, 1 thread each", why,
-                                                                      hw["cpu-wall"])]
+        return [skipped(default_name, why, hw["cpu-wall"]), skipped(pinned_name, why, hw["cpu-wall"])]
     policy = tiny_policy(stats_key=TOY_SUITE)
     sides = {"1": (1, None), "1 pinned": (1, ONE_THREAD), "2": (2, None)}  # evaluate.py gives 2 workers 1 thread each
     if sizes.quick:
@@ -664,7 +664,7 @@ def worker_scaling(sizes: Sizes, hw: dict) -> list:
                 [a / b for a, b in zip(walls["1"], walls["2"])], "1 worker / 2 workers (wall)",
                 hw["cpu-wall"], None, f"evaluate.py's thread defaults (1 worker: torch's default threads); {work}")
             if "1" in walls else skipped(default_name, "not in --quick", hw["cpu-wall"]),
-            row("rollout_cost/evaluate.py 1 -> 2 workers, 1 thread each", median["2"], median["1 pinned"], "s",
+            row(pinned_name, median["2"], median["1 pinned"], "s",
                 [a / b for a, b in zip(walls["1 pinned"], walls["2"])], "1 worker / 2 workers (wall)",
                 hw["cpu-wall"], None, f"1 worker run with OMP_NUM_THREADS=1; {work}")]
 

@@ -897,9 +897,10 @@ def evaluate(argv=None) -> dict:
             raise EvalError(f"--{flag.replace('_', '-')}: must be at least 1, got {getattr(args, flag)}")
     if args.max_steps is not None and args.max_steps < 1:
         raise EvalError(f"--max-steps: must be at least 1, got {args.max_steps}")
-    if args.workers > cpu_cores():  # each worker steps its simulators and its model on its share of the cores
-        raise EvalError(f"--workers {args.workers}: more workers than the {cpu_cores()} CPU cores this process may "
-                        f"use, which would share cores and run many times slower; give at most --workers {cpu_cores()}")
+    cores = cpu_cores()
+    if args.workers > cores:  # each worker steps its simulators and its model on its share of the cores
+        raise EvalError(f"--workers {args.workers}: more workers than the {cores} CPU cores this process may use, "
+                        f"which would share cores and run many times slower; give at most --workers {cores}")
     if args.results is not None:
         check_results_path(Path(args.results))
     suites = parse_suites(args.suite)
@@ -943,7 +944,7 @@ def evaluate(argv=None) -> dict:
         device = str(metavla.torch_device(args.device))
     except ValueError as e:
         raise EvalError(f"--device {e}") from None
-    threads = max(1, cpu_cores() // args.workers) if args.workers > 1 else None
+    threads = max(1, cores // args.workers) if args.workers > 1 else None
     center_crop = None
     if checkpoint:
         center_crop, line = resolve_center_crop(args.center_crop, checkpoint)

@@ -145,8 +145,8 @@ def check_flags_of_out(out: Path, train_flags: list, evaluation: dict) -> None:
     if (not isinstance(before, list) or not all(isinstance(f, str) for f in before)
             or not isinstance(given.get("evaluation"), dict)):
         raise TableError(f"{path}: expected {{\"train_flags\": [strings], \"evaluation\": {{flag: value}}}}")
-    if before != train_flags and (train_settings(before) is None
-                                  or train_settings(before) != train_settings(train_flags)):
+    settings = train_settings(before)
+    if before != train_flags and (settings is None or settings != train_settings(train_flags)):
         was, now = " ".join(before) or "none", " ".join(train_flags) or "none"
         raise TableError(f"{path}: the runs in {out} were given the train.py flags {was}, this call gives {now}; "
                          "give the same flags, or another --out")
