@@ -61,6 +61,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+import loading
 import metavla as mv
 
 ROOT = Path(__file__).resolve().parent
@@ -272,7 +273,7 @@ def random_context(model: mv.MetaVLA, n_tasks: int, b_C: int, seed: int = 0):
 def twin_without_mar(model: mv.MetaVLA) -> mv.MetaVLA:
     """The same model without MAR, *sharing* every backbone tensor (built on meta, then assigned):
     the "without" side of an overhead measurement, at no extra memory."""
-    with torch.device("meta"):
+    with torch.device("meta"), loading.skip_init():
         twin = mv.MetaVLA(replace(model.config, mar=False), model.tokenizer)
     state = {k: v for k, v in model.state_dict(keep_vars=True).items() if not k.startswith(("mar.", "mar_head."))}
     twin.load_state_dict(state, assign=True)

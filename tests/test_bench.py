@@ -125,6 +125,20 @@ def test_gpu_latency_rows_dry_run_on_cpu():
         assert r["ratio"] is None or (math.isfinite(r["ratio"]) and r["ratio"] > 0), r
 
 
+def test_the_twin_without_mar_is_built_without_importing_dynamo():
+    """twin_without_mar builds on the meta device, where torch.nn.init's decompositions would import torch._dynamo
+    (and with it triton, under the CUDA build of torch: an import that crashed a process with LIBERO's simulator
+    loaded). A fresh process, as the test process may have imported it already; its parameters are the model's."""
+    code = ("import sys, bench\n"
+            "model = bench.tiny_policy(mar=True)\n"
+            "twin = bench.twin_without_mar(model)\n"
+            "assert twin.llm.lm_head.weight is model.llm.lm_head.weight\n"
+            "print('torch._dynamo' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["False"]
+
+
 def test_cpu_bf16_row_times_two_copies_of_one_model_and_names_the_cpus_bf16_units():
     """The --cpu-bf16 row on a small batch: both sides ran (finite, positive samples/s, a ratio per round), the
     fp32 side's model is the one given, and the note says which bf16 units the CPU has (or "none")."""
