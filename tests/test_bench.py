@@ -127,8 +127,8 @@ def test_gpu_latency_rows_dry_run_on_cpu():
 
 def test_the_twin_without_mar_is_built_without_importing_dynamo():
     """twin_without_mar builds on the meta device, where torch.nn.init's decompositions would import torch._dynamo
-    (and with it triton, under the CUDA build of torch: an import that crashed a process with LIBERO's simulator
-    loaded). A fresh process, as the test process may have imported it already; its parameters are the model's."""
+    (its memory and seconds: docs/benchmarks.md). A fresh process, as the test process may have imported it
+    already; the twin's parameters are the model's."""
     code = ("import sys, bench\n"
             "model = bench.tiny_policy(mar=True)\n"
             "twin = bench.twin_without_mar(model)\n"
